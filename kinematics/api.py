@@ -54,6 +54,7 @@ def _batched(single):
     def checked(robot: Robot, q, *static):
         return run(robot, check_q(robot, q), static=static)
 
+    checked.jitted = run  # exposed for compile-count checks
     return checked
 
 

@@ -70,7 +70,12 @@ class Robot:
             raise KeyError(f"no link named {name!r}; links are {self.link_names}") from None
 
     def astype(self, dtype) -> Robot:
-        """The same robot with every array cast to `dtype` (float64 for gradient checks)."""
+        """The same robot with every array cast to `dtype`.
+
+        Casting keeps the values, so a float32 robot cast up has float32-rounded constants; for a
+        full-precision float64 model (gradient checks) use `load_panda(dtype=jnp.float64)` with
+        float64 enabled.
+        """
         return jax.tree.map(lambda a: jnp.asarray(a, dtype), self)
 
     # The kinematics, with input checks and batching; see kinematics.fk and kinematics.jacobians.

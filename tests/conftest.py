@@ -1,0 +1,33 @@
+"""Shared fixtures. Data under ../shared is optional: tests that need it skip with a message."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+
+def shared_path(*parts: str) -> Path:
+    """A path under ../shared, or pytest.skip naming what is missing."""
+    path = SHARED.joinpath(*parts)
+    if not path.exists():
+        pytest.skip(f"{path} is absent (../shared is not beside the checkout); skipping this check")
+    return path
+
+
+@pytest.fixture(scope="session")
+def robot():
+    import kinematics
+
+    return kinematics.load_panda()
+
+
+@pytest.fixture
+def x64():
+    """Run the test body with float64 enabled."""
+    with jax.enable_x64(True):
+        yield
