@@ -9,10 +9,10 @@ Normalisation (`normalize_mesh`), in order:
   2. merge duplicate vertices, ignoring texture seams and split normals (the YCB .obj files and
      duck.glb look open until merged), drop degenerate and duplicate faces and unused vertices;
   3. rotate the file's up axis onto +z;
-  4. scale so that the longest bounding-box extent equals `size_m` (None: the file is in metres);
-  5. if the mesh is several closed shells, fuse them into one closed surface by a boolean union
-     (manifold3d), so that the ground-truth signed distance is that of the union; a closed mesh
-     with inward normals is inverted;
+  4. if the mesh is several closed shells, fuse them into one closed surface by a boolean union
+     (manifold3d), so that the ground-truth signed distance is that of the union;
+  5. scale so that the longest bounding-box extent equals `size_m` (None: the file is in metres);
+     a closed mesh with inward normals is inverted;
   6. move the bottom centre of the bounding box to the origin.
 
 Built-in objects (no file needed; made here from trimesh primitives, our own vertex code and
@@ -79,11 +79,18 @@ class WorldObject:
 
 
 def rotation_up_to_z(up: str) -> np.ndarray:
-    """The 4 x 4 rotation taking the axis `up` ("x", "y", "z", "-x", "-y", "-z") onto +z."""
+    """The 4 x 4 rotation taking the axis `up` ("x", "y", "z", "-x", "-y", "-z") onto +z by the shortest turn.
+
+    "y" (as in most scans): +90 deg about x, (x, y, z) -> (x, -z, y); "x": -90 deg about y.
+    """
     key = str(up).strip().lower().lstrip("+")
     if key not in _UP_AXES:
         raise ValueError(f"up axis must be one of {sorted(_UP_AXES)}, got {up!r}")
-    return trimesh.geometry.align_vectors(np.array(_UP_AXES[key]), np.array([0.0, 0.0, 1.0]))
+    a, z = np.array(_UP_AXES[key]), np.array([0.0, 0.0, 1.0])
+    if key == "z":
+        return np.eye(4)
+    axis = np.cross(a, z) if key != "-z" else np.array([1.0, 0.0, 0.0])  # the shortest turn; -z: pi about x
+    return trimesh.transformations.rotation_matrix(np.arccos(np.clip(a @ z, -1.0, 1.0)), axis)
 
 
 def normalize_mesh(
@@ -109,20 +116,21 @@ def normalize_mesh(
     if size_m is not None and not (np.isfinite(size_m) and size_m > 0):
         raise ValueError(f"{source}: size_m must be a positive number of metres, got {size_m!r}")
 
+    used = vertices[np.unique(faces)]
+    raw_extents = used.max(axis=0) - used.min(axis=0)
+    if not raw_extents.max() > 1e-9 * max(1.0, float(np.abs(used).max())):
+        raise ValueError(f"{source}: the object has zero size (bounding-box extents {raw_extents.tolist()})")
     out = trimesh.Trimesh(vertices, faces, process=False)
     out.merge_vertices(merge_tex=True, merge_norm=True)
     out.update_faces(out.nondegenerate_faces(height=None) & out.unique_faces())
     out.remove_unreferenced_vertices()
     if len(out.faces) == 0:
-        raise ValueError(f"{source}: the mesh has no non-degenerate faces")
-    extent = float(out.extents.max())
-    if not extent > 1e-9 * max(1.0, float(np.abs(out.vertices).max())):
-        raise ValueError(f"{source}: the object has zero size (bounding-box extents {out.extents.tolist()})")
+        raise ValueError(f"{source}: the mesh has no non-degenerate faces (it is flat or collapsed)")
 
     out.apply_transform(rotation_up_to_z(up))
-    if size_m is not None:
-        out.apply_scale(float(size_m) / extent)
     out = _fuse_shells(out, source)
+    if size_m is not None:
+        out.apply_scale(float(size_m) / float(out.extents.max()))
     if out.is_watertight and out.volume < 0:
         out.invert()
     lo, hi = out.bounds
