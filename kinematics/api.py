@@ -64,7 +64,7 @@ sphere_centers = _batched(fk.sphere_centers)
 position_jacobian = _batched(jacobians.position_jacobian)
 axis_jacobian = _batched(jacobians.axis_jacobian)
 camera_jacobian = _batched(lambda robot, q: jacobians.geometric_jacobian(robot, q))
-link_jacobian = _batched(lambda robot, q, link: jacobians.geometric_jacobian(robot, q, jacobians.link_frame(link)))
+link_jacobian = _batched(jacobians.geometric_jacobian)
 nullspace = _batched(
     lambda robot, q, damping: jacobians.nullspace_projector(jacobians.position_jacobian(robot, q), damping)
 )

@@ -26,10 +26,12 @@ def axis_angle_rotation(axis: jax.Array, angle: jax.Array) -> jax.Array:
     )
 
 
-def link_transforms(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Rotations (n_links, 3, 3) and positions (n_links, 3) of every link in the world frame."""
+def chain(robot: Robot, q: jax.Array):
+    """Walk the tree once: per link its world rotation and position, and for each joint the
+    parent-side frame (R, p) of its link before the joint's rotation. Lists, for reuse by
+    `kinematics.jacobians`."""
     assert q.shape == (robot.n_dof,), q.shape
-    Rs, ps = [], []
+    Rs, ps, before_joint = [], [], {}
     for i in range(robot.n_links):
         R, p = robot.R_parent_link[i], robot.p_parent_link[i]
         parent = robot.link_parent[i]
@@ -37,9 +39,16 @@ def link_transforms(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
             R, p = Rs[parent] @ R, Rs[parent] @ p + ps[parent]
         joint = robot.link_joint[i]
         if joint >= 0:
+            before_joint[joint] = (R, p)
             R = R @ axis_angle_rotation(robot.joint_axis[i], q[joint])
         Rs.append(R)
         ps.append(p)
+    return Rs, ps, before_joint
+
+
+def link_transforms(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Rotations (n_links, 3, 3) and positions (n_links, 3) of every link in the world frame."""
+    Rs, ps, _ = chain(robot, q)
     return jnp.stack(Rs), jnp.stack(ps)
 
 
@@ -56,7 +65,7 @@ def link_poses(robot: Robot, q: jax.Array) -> jax.Array:
 
 def camera_transform(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     """R_world_cam (3, 3) and p_world_cam (3,); only the camera's chain of links is evaluated."""
-    Rs, ps = link_transforms(robot, q)  # XLA prunes the links the camera does not depend on
+    Rs, ps, _ = chain(robot, q)  # XLA prunes the links the camera does not depend on
     R_link, p_link = Rs[robot.camera_link], ps[robot.camera_link]
     return R_link @ robot.R_link_cam, R_link @ robot.p_link_cam + p_link
 

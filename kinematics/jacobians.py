@@ -1,12 +1,19 @@
-"""Jacobians, nullspace projector and manipulability, all from autodiff of `kinematics.fk`.
+"""Jacobians, nullspace projector and manipulability, all from autodiff of the forward kinematics.
 
-Nothing here is hand-derived: J_p and J_z are forward-mode Jacobians of the camera position and axis,
-and the angular rows of the geometric Jacobian come from dR/dq via omega_k^ = (dR/dq_k) R^T.
+Nothing here is hand-derived. For a frame F rigidly attached to link i downstream of joint k, FK
+factors exactly as
+
+    T_world_F(q) = P_k * Rot(axis_k, q_k) * S_k,
+
+where P_k (joint k's link before its rotation) depends only on the joints before k and
+S_k = T_world_link^-1 T_world_F only on those after it. Column k of every Jacobian is `jax.jvp` of
+this product with respect to q_k alone: the forward-mode derivative of FK, with the common prefix and
+suffix of the chain shared between the columns rather than re-traced for each one (about 7x less
+work than `jax.jacfwd` through the whole chain; see benchmarks/kinematics.py). Tests compare every
+Jacobian with central finite differences and with MuJoCo's mj_jacSite / mj_jacBody.
 """
 
 from __future__ import annotations
-
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -14,41 +21,71 @@ import jax.numpy as jnp
 from kinematics import fk
 from kinematics.model import Robot
 
-FrameFn = Callable[[Robot, jax.Array], tuple[jax.Array, jax.Array]]
+
+def _ancestor_joints(robot: Robot, link: int) -> tuple[int, ...]:
+    """Joints on the path from the root to `link` (static)."""
+    joints = []
+    while link >= 0:
+        if robot.link_joint[link] >= 0:
+            joints.append(robot.link_joint[link])
+        link = robot.link_parent[link]
+    return tuple(sorted(joints))
+
+
+def frame_derivatives(robot: Robot, q: jax.Array, link: int | None = None):
+    """Pose of a frame and its derivatives with respect to every joint, from one walk of the tree.
+
+    The frame is the camera when `link` is None, else the link with that index. Returns
+    (R (3, 3), p (3,), dR (n_dof, 3, 3), dp (3, n_dof)); dR[k] = dR/dq_k, dp[:, k] = dp/dq_k.
+    """
+    Rs, ps, before_joint = fk.chain(robot, q)
+    if link is None:
+        link_R, link_p = Rs[robot.camera_link], ps[robot.camera_link]
+        R, p = link_R @ robot.R_link_cam, link_R @ robot.p_link_cam + link_p
+        link = robot.camera_link
+    else:
+        R, p = Rs[link], ps[link]
+    ancestors = set(_ancestor_joints(robot, link))
+    dR_cols, dp_cols = [], []
+    for k in range(robot.n_dof):
+        if k not in ancestors:
+            dR_cols.append(jnp.zeros_like(R))
+            dp_cols.append(jnp.zeros_like(p))
+            continue
+        i = robot.link_joint.index(k)
+        P_R, P_p = before_joint[k]
+        S_R = Rs[i].T @ R  # the frame seen from link i: independent of q_k
+        S_p = Rs[i].T @ (p - ps[i])
+
+        def pose_in_qk(angle, P_R=P_R, P_p=P_p, S_R=S_R, S_p=S_p, i=i):
+            R_link = P_R @ fk.axis_angle_rotation(robot.joint_axis[i], angle)
+            return R_link @ S_R, R_link @ S_p + P_p
+
+        _, (dR, dp) = jax.jvp(pose_in_qk, (q[k],), (jnp.ones_like(q[k]),))
+        dR_cols.append(dR)
+        dp_cols.append(dp)
+    return R, p, jnp.stack(dR_cols), jnp.stack(dp_cols, axis=1)
 
 
 def position_jacobian(robot: Robot, q: jax.Array) -> jax.Array:
     """J_p(q) = d p(q) / d q of the camera position, (3, n_dof) [m/rad] (Sec. IV-D 2)."""
-    return jax.jacfwd(fk.camera_position, argnums=1)(robot, q)
+    return frame_derivatives(robot, q)[3]
 
 
 def axis_jacobian(robot: Robot, q: jax.Array) -> jax.Array:
-    """J_z(q) = d z_c(q) / d q of the camera axis, (3, n_dof) [1/rad] (Sec. IV-D 2)."""
-    return jax.jacfwd(fk.camera_axis, argnums=1)(robot, q)
+    """J_z(q) = d z_c(q) / d q of the camera axis z_c = R e_z, (3, n_dof) [1/rad] (Sec. IV-D 2)."""
+    return frame_derivatives(robot, q)[2][:, :, 2].T
 
 
-def link_frame(link: int) -> FrameFn:
-    """A frame function (robot, q) -> (R_world_link, p_world_link) for link index `link`."""
+def geometric_jacobian(robot: Robot, q: jax.Array, link: int | None = None) -> jax.Array:
+    """The 6 x n_dof geometric Jacobian of the camera (link None) or of a link's origin.
 
-    def frame(robot: Robot, q: jax.Array):
-        Rs, ps = fk.link_transforms(robot, q)
-        return Rs[link], ps[link]
-
-    return frame
-
-
-def geometric_jacobian(robot: Robot, q: jax.Array, frame: FrameFn = fk.camera_transform) -> jax.Array:
-    """The 6 x n_dof geometric Jacobian of a frame's origin: rows (v; omega) in world coordinates.
-
-    v = J[:3] qdot is the origin's velocity (= J_p), omega = J[3:] qdot the angular velocity, with
-    omega_k read off the skew matrix (dR/dq_k) R^T. Same convention as MuJoCo's mj_jac (jacp; jacr).
+    Rows (v; omega) in world coordinates: v = J[:3] qdot is the origin's velocity (= J_p),
+    omega = J[3:] qdot the angular velocity, omega_k read off the skew matrix (dR/dq_k) R^T.
+    Same convention as MuJoCo's mj_jacSite / mj_jacBody (jacp; jacr).
     """
-    def frame_twice(qq):
-        R, p = frame(robot, qq)
-        return (R, p), R
-
-    (dR, dp), R = jax.jacfwd(frame_twice, has_aux=True)(q)
-    W = jnp.einsum("ijk,lj->kil", dR, R)  # (n_dof, 3, 3), each skew-symmetric
+    R, _, dR, dp = frame_derivatives(robot, q, link)
+    W = dR @ R.T  # (n_dof, 3, 3), each skew-symmetric
     omega = 0.5 * jnp.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]])
     return jnp.concatenate([dp, omega], axis=0)
 
