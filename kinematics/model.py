@@ -247,5 +247,4 @@ def load_robot(
 
 def load_panda(dtype=jnp.float32) -> Robot:
     """The project's Franka Emika Panda (kinematics/panda/panda.xml) with its collision spheres."""
-    spheres = PANDA_SPHERES if PANDA_SPHERES.exists() else None
-    return load_robot(PANDA_MJCF, camera_site="camera", spheres_path=spheres, dtype=dtype)
+    return load_robot(PANDA_MJCF, camera_site="camera", spheres_path=PANDA_SPHERES, dtype=dtype)
