@@ -189,6 +189,21 @@ def test_robot_occludes_when_in_view(duck_scene):
     assert ((capsules > 0) & ((without == 0) | (capsules < without - 1e-3))).mean() > 0.03
 
 
+def test_frustum_culling_changes_nothing(duck_scene, monkeypatch):
+    from osvp_jax.world import camera
+
+    q = np.asarray(duck_scene.robot.home)
+    views = [world.look_at([1.2, 0.3, 0.6], [0.1, 0.0, 0.4]), world.look_at([0.9, -0.6, 0.4], [0.3, 0.0, 0.3])]
+    views.append(world.default_view(duck_scene))
+    culled = [world.render(duck_scene, T, SMALL, q=q) for T in views]
+    n_culled = [len(camera._outside_frustum(duck_scene, T, np.array([1, 0, 1, 1, 0, 0], np.uint8), 0.8, 5.0)) for T in views]
+    monkeypatch.setattr(camera, "_outside_frustum", lambda *a: np.zeros(0, int))
+    for T, frame in zip(views, culled):
+        full = world.render(duck_scene, T, SMALL, q=q)
+        assert np.array_equal(full.depth, frame.depth) and np.array_equal(full.rgb, frame.rgb)
+    assert max(n_culled) > 20  # most of the 61 spheres lie outside the view
+
+
 def test_noise_is_seeded_and_depth_proportional(box_scene):
     T = world.look_at([0.1, 0.3, 0.5], [0.1, 0.3, 0.0])  # straight down onto the table, 0.5 m
     clean = world.render(box_scene, T, SMALL).depth

@@ -105,6 +105,24 @@ def _rng(key) -> np.random.Generator:
     raise ValueError(f"key must be an int seed, a numpy Generator or a JAX PRNG key, got {type(key).__name__}")
 
 
+_GROUP_CULLED = 5  # a geom group no render enables
+
+
+def _outside_frustum(scene: Scene, T_world_cam, geomgroup, cos_max: float, cutoff: float) -> np.ndarray:
+    """Ids of enabled geoms whose bounding spheres miss the cone around all pixel rays (or lie beyond cutoff)."""
+    model, data = scene.model, scene.data
+    ids = np.nonzero(geomgroup[model.geom_group] > 0)[0]
+    c_cam = (data.geom_xpos[ids] - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]  # centres in the camera frame
+    r = model.geom_rbound[ids]
+    dist = np.linalg.norm(c_cam, axis=1)
+    inside = dist <= r
+    cos_c = np.where(inside, 1.0, c_cam[:, 2] / np.where(inside, 1.0, dist))
+    ang = np.arccos(np.clip(cos_c, -1.0, 1.0)) - np.arcsin(np.clip(r / np.where(inside, 1.0, dist), 0.0, 1.0))
+    visible = inside | ((ang <= np.arccos(cos_max) + 1e-6) & (dist - r <= cutoff))
+    visible |= r <= 0  # planes and such (rbound 0): never culled
+    return ids[~visible]
+
+
 def _check_pose(T) -> np.ndarray:
     T = np.asarray(T, np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
@@ -171,10 +189,17 @@ def render(
     dist = np.empty(n, np.float64)
     normal = np.empty(3 * n, np.float64)
     cutoff = config.far / float(dir_z.min())
-    mujoco.mj_multiRay(
-        scene.model, scene.data, np.ascontiguousarray(T_world_cam[:3, 3]), vec.ravel(), geomgroup, 1, -1,
-        geomid, dist, normal, n, cutoff,
-    )  # fmt: skip
+    model = scene.model
+    culled = _outside_frustum(scene, T_world_cam, geomgroup, float(dir_z.min()), cutoff)
+    saved = model.geom_group[culled].copy()
+    model.geom_group[culled] = _GROUP_CULLED  # geoms no ray can reach: skip them, results unchanged
+    try:
+        mujoco.mj_multiRay(
+            model, scene.data, np.ascontiguousarray(T_world_cam[:3, 3]), vec.ravel(), geomgroup, 1, -1,
+            geomid, dist, normal, n, cutoff,
+        )  # fmt: skip
+    finally:
+        model.geom_group[culled] = saved
     normal = normal.reshape(n, 3)
     depth = dist * dir_z
     hit = (geomid >= 0) & (dist >= 0)
