@@ -216,11 +216,11 @@ def render(
     valid = hit & (depth >= config.near) & (depth <= config.far)
     depth = np.where(valid, depth, 0.0).astype(np.float32)
 
-    rgb = np.empty((n, 3), np.float64)
-    rgb[:] = np.asarray(config.background_rgb, np.float64) / 255.0
-    gid = geomid[hit]
-    rgb[hit] = scene.model.geom_rgba[gid, :3] * (0.3 + 0.7 * cos_inc[hit])[:, None]
-    rgb = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    # Colour per geom (the last row: background), times the headlight shading.
+    palette = np.vstack([model.geom_rgba[:, :3] * 255.0, np.asarray(config.background_rgb, np.float64)])
+    shade = np.where(hit, 0.3 + 0.7 * cos_inc, 1.0).astype(np.float32)
+    colour = palette.astype(np.float32)[np.where(hit, geomid, -1)]
+    rgb = np.clip(colour * shade[:, None] + 0.5, 0, 255).astype(np.uint8)
     H, W = intrinsics.height, intrinsics.width
     return Frame(depth=depth.reshape(H, W), intrinsics=intrinsics, T_world_cam=T_world_cam, time=float(time), rgb=rgb.reshape(H, W, 3))
 

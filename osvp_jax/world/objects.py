@@ -122,7 +122,7 @@ def normalize_mesh(
         raise ValueError(f"{source}: the object has zero size (bounding-box extents {raw_extents.tolist()})")
     out = trimesh.Trimesh(vertices, faces, process=False)
     out.merge_vertices(merge_tex=True, merge_norm=True)
-    out.update_faces(out.nondegenerate_faces(height=None) & out.unique_faces())
+    out.update_faces(out.nondegenerate_faces() & out.unique_faces())
     out.remove_unreferenced_vertices()
     if len(out.faces) == 0:
         raise ValueError(f"{source}: the mesh has no non-degenerate faces (it is flat or collapsed)")
@@ -318,7 +318,7 @@ def load_object(
         size = default_size if size_m is None else size_m
         source = f"built-in {obj!r}"
         return WorldObject(obj, normalize_mesh(factory(), up=up or "z", size_m=size, source=source), source)
-    if isinstance(obj, str) and not Path(obj).suffix:
+    if isinstance(obj, str) and not Path(obj).suffix and not Path(obj).is_file():
         registry = shared_objects(objects_dir)
         if obj in registry:
             entry = registry[obj]
