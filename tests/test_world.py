@@ -109,6 +109,8 @@ def test_bad_input_gives_clear_errors(tmp_path):
         world.load_object(tmp_path / "missing.obj")
     with pytest.raises(ValueError, match="too large for the workspace"):
         world.make_scene(world.load_object("box", size_m=0.9))
+    with pytest.raises(ValueError, match="MuJoCo could not compile.*at least 4 vertices"):
+        world.make_scene(trimesh.Trimesh([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], [[0, 1, 2]], process=False))
     with pytest.raises(ValueError, match="unknown object 'teapot'"):
         world.load_object("teapot")
 
@@ -187,6 +189,16 @@ def test_robot_occludes_when_in_view(duck_scene):
     none_scene = world.make_scene("toy_duck", world.SceneConfig(robot_geoms="none"))
     assert np.array_equal(world.render(none_scene, T, SMALL, q=q).depth, without)
     assert ((capsules > 0) & ((without == 0) | (capsules < without - 1e-3))).mean() > 0.03
+
+
+def test_the_hand_never_sees_itself(duck_scene):
+    # Nothing is excluded from the rays: the hand's and fingers' spheres lie outside the field of view.
+    config = world.CameraConfig(near=1e-5)
+    robot = duck_scene.robot
+    Q = np.random.default_rng(4).uniform(robot.lower, robot.upper, (6, 7))
+    for q in Q:
+        depth = world.render(duck_scene, q, SMALL, config=config, q=None).depth
+        assert depth[depth > 0].min(initial=np.inf) > 0.05
 
 
 def test_frustum_culling_changes_nothing(duck_scene, monkeypatch):

@@ -16,7 +16,9 @@ Geom groups (mj_multiRay's geomgroup filter): 0 the object, 1 the MJCF's coarse 
 2 the robot's collision spheres (kinematics/panda/panda_spheres.json, added here as sphere geoms),
 3 the table. Which robot geometry occludes the camera is `SceneConfig.robot_geoms`: "spheres" (the
 default: fitted to the Panda's real link meshes, and the same spheres the planner avoids), "capsules"
-or "none". No geom collides (contype 0): the model is for ray casting and viewing only.
+or "none". Nothing is excluded from the rays: the hand's and fingers' spheres lie outside the
+camera's field of view (tested), so the camera never sees its own mount. No geom collides
+(contype 0): the model is for ray casting and viewing only.
 
 The scene is a simulator: planning stages never import it; they see it only through the `Frame`s
 that `osvp_jax.world.camera.render` makes.
