@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import jax
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+# ../shared beside the checkout; OSVP_SHARED points elsewhere (e.g. at nothing, to check the skips).
+SHARED = Path(os.environ.get("OSVP_SHARED", REPO.parent / "shared"))
 
 
 def shared_path(*parts: str) -> Path:

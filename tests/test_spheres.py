@@ -21,10 +21,10 @@ import mujoco
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.conftest import REPO, shared_path
+
 PANDA_XML = REPO / "kinematics" / "panda" / "panda.xml"
 SPHERES_JSON = REPO / "kinematics" / "panda" / "panda_spheres.json"
-MENAGERIE = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "franka_emika_panda"
 
 BODIES = ["link0", "link1", "link2", "link3", "link4", "link5", "link6", "link7", "hand", "left_finger", "right_finger"]
 N_CONFIGS = 20
@@ -92,9 +92,8 @@ def _geom_samples(model, g, n, rng):
 
 
 def test_spheres_cover_menagerie_collision_geometry():
-    if not MENAGERIE.is_dir():
-        pytest.skip(f"MuJoCo Menagerie Panda not found at {MENAGERIE} (needed for the coverage test)")
-    ref = mujoco.MjModel.from_xml_path(str(MENAGERIE / "panda.xml"))
+    menagerie = shared_path("reference", "franka_emika_panda")
+    ref = mujoco.MjModel.from_xml_path(str(menagerie / "panda.xml"))
     ours = mujoco.MjModel.from_xml_path(str(PANDA_XML))
     dref, dours = mujoco.MjData(ref), mujoco.MjData(ours)
     assert ours.nq == 7
