@@ -15,7 +15,6 @@ a planner would need).
 """
 
 import json
-from pathlib import Path
 
 import mujoco
 import numpy as np
