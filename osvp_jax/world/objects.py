@@ -23,7 +23,7 @@ handle; 0.12 m), and the analytic test shapes "sphere" (radius 0.06 m) and "box"
 0.06 m).
 
 The benchmark objects of ../shared/objects/objects.json ("bunny", "dragon", ...) load by name when
-that folder exists (or from `objects_dir`, or the folder named by $OSVP_JAX_OBJECTS).
+that folder exists (or from `objects_dir`, $OSVP_JAX_OBJECTS, or $OSVP_SHARED/objects).
 """
 
 from __future__ import annotations
@@ -174,11 +174,14 @@ def load_mesh_file(path: str | os.PathLike, *, up: str = "z", size_m: float | No
 
 
 def resolve_objects_dir(objects_dir: str | os.PathLike | None = None) -> Path:
-    """The folder of objects.json: the argument, else $OSVP_JAX_OBJECTS, else ../shared/objects."""
+    """The folder of objects.json: the argument, else $OSVP_JAX_OBJECTS, else $OSVP_SHARED/objects, else ../shared/objects."""
     if objects_dir is not None:
         return Path(objects_dir)
-    env = os.environ.get("OSVP_JAX_OBJECTS")
-    return Path(env) if env else SHARED_OBJECTS_DIR
+    if os.environ.get("OSVP_JAX_OBJECTS"):
+        return Path(os.environ["OSVP_JAX_OBJECTS"])
+    if os.environ.get("OSVP_SHARED"):
+        return Path(os.environ["OSVP_SHARED"]) / "objects"
+    return SHARED_OBJECTS_DIR
 
 
 def shared_objects(objects_dir: str | os.PathLike | None = None) -> dict[str, dict]:
