@@ -29,6 +29,7 @@ that folder exists (or from `objects_dir`, $OSVP_JAX_OBJECTS, or $OSVP_SHARED/ob
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import warnings
@@ -289,6 +290,16 @@ BUILTIN_OBJECTS = {
 }
 
 
+@functools.lru_cache(maxsize=None)
+def _built(name: str) -> trimesh.Trimesh:
+    return BUILTIN_OBJECTS[name][0]()
+
+
+def _builtin_mesh(name: str) -> trimesh.Trimesh:
+    """A fresh copy of a built-in object's mesh (each is made once per process)."""
+    return _built(name).copy()
+
+
 def load_object(
     obj: str | os.PathLike | trimesh.Trimesh | WorldObject,
     *,
@@ -306,7 +317,7 @@ def load_object(
         benchmark objects, the native size for built-ins, files and meshes (taken to be in m).
       up: the file's up axis ("x", "y", "z", "-x", ...), rotated onto +z; default: objects.json's
         for benchmark objects, "z" otherwise.
-      objects_dir: folder of objects.json (default $OSVP_JAX_OBJECTS or ../shared/objects).
+      objects_dir: folder of objects.json (default: see `resolve_objects_dir`).
     Raises:
       ValueError naming the object or file and what is wrong.
     """
@@ -317,10 +328,9 @@ def load_object(
     if isinstance(obj, trimesh.Trimesh):
         return WorldObject("mesh", normalize_mesh(obj, up=up or "z", size_m=size_m, source="<trimesh.Trimesh>"), "<trimesh.Trimesh>")
     if isinstance(obj, str) and obj in BUILTIN_OBJECTS:
-        factory, default_size = BUILTIN_OBJECTS[obj]
-        size = default_size if size_m is None else size_m
+        size = BUILTIN_OBJECTS[obj][1] if size_m is None else size_m
         source = f"built-in {obj!r}"
-        return WorldObject(obj, normalize_mesh(factory(), up=up or "z", size_m=size, source=source), source)
+        return WorldObject(obj, normalize_mesh(_builtin_mesh(obj), up=up or "z", size_m=size, source=source), source)
     if isinstance(obj, str) and not Path(obj).suffix and not Path(obj).is_file():
         registry = shared_objects(objects_dir)
         if obj in registry:
