@@ -264,6 +264,8 @@ def test_frame_shapes_and_bad_poses(box_scene):
         world.render(box_scene, np.zeros(6), intr)
     with pytest.raises(ValueError, match="not a rotation"):
         world.render(box_scene, np.diag([1.0, 1.0, 2.0, 1.0]), intr)
+    with pytest.raises(ValueError, match="fx, fy > 0"):
+        world.render(box_scene, world.default_view(box_scene), Intrinsics(fx=-1.0, fy=50.0, cx=1.0, cy=1.0, width=4, height=4))
 
 
 # ----------------------------------------------------------------------------------------- ground truth

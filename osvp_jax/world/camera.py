@@ -65,12 +65,20 @@ class CameraConfig:
         return cls(**{"noise_rel": 0.003, "dropout_start_deg": 70.0, "dropout_rate": 0.005, **kwargs})
 
 
-@functools.lru_cache(maxsize=16)
 def _unit_directions(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Unit camera-frame ray directions (H*W, 3) through the pixel centres and their z components."""
-    d = intrinsics.pixel_directions().reshape(-1, 3)
+    values = (float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy))
+    if not all(np.isfinite(values)) or values[0] <= 0 or values[1] <= 0:
+        raise ValueError(f"intrinsics must have finite fx, fy > 0 and finite cx, cy, got {values}")
+    return _cached_directions(*values, int(intrinsics.width), int(intrinsics.height))
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_directions(fx, fy, cx, cy, width, height):
+    d = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height).pixel_directions().reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
-    return np.ascontiguousarray(d), np.ascontiguousarray(d[:, 2])
+    d.setflags(write=False)
+    return d, np.ascontiguousarray(d[:, 2])
 
 
 def look_at(eye_world, target_world, up_world=(0.0, 0.0, 1.0)) -> np.ndarray:

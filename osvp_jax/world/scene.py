@@ -47,7 +47,7 @@ _ROBOT_GEOMS = ("spheres", "capsules", "none")
 class SceneConfig:
     """Layout of the work cell (m); see the module docstring."""
 
-    table_height: float = 0.0  # z of the table top = the robot's mounting plane [m]
+    table_height: float = 0.0  # z of the table top [m]; 0: the robot's mounting plane (base at z = 0)
     object_xy: tuple[float, float] = (0.55, 0.0)  # where the object's bottom centre stands [m]
     table_min_xy: tuple[float, float] = (-0.4, -0.7)  # table top corners [m]
     table_max_xy: tuple[float, float] = (1.0, 0.7)
