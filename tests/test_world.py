@@ -169,6 +169,15 @@ def test_backprojected_points_lie_on_the_surface(duck_scene):
         np.testing.assert_allclose(away, np.linalg.norm(points - frame.T_world_cam[:3, 3], axis=1), rtol=1e-9)
 
 
+def test_object_mask_marks_the_pixels_on_the_object(duck_scene):
+    gt = world.GroundTruth.from_scene(duck_scene)
+    frame, mask = world.render_with_mask(duck_scene, world.default_view(duck_scene, 0.3), SMALL)
+    points, _ = backproject(frame)
+    on_object = np.abs(gt.sdf(points)) < 1e-3
+    assert mask.sum() > 300 and (~mask & frame.valid()).sum() > 300  # duck and table both in view
+    np.testing.assert_array_equal(mask[frame.valid()], on_object)
+
+
 def test_camera_pose_comes_from_fk_and_matches_mujoco(duck_scene):
     q = np.array([0.3, -0.2, 0.1, -2.2, 0.05, 2.0, 0.6])
     frame = world.render(duck_scene, q, SMALL)

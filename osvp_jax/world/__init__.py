@@ -10,7 +10,7 @@ This stage is the simulator: planning stages never import it and read the world 
 `osvp_jax.frames.Frame`s that `render` returns; the ground truth is for metrics.
 """
 
-from osvp_jax.world.camera import CameraConfig, default_view, look_at, render
+from osvp_jax.world.camera import CameraConfig, default_view, look_at, render, render_with_mask
 from osvp_jax.world.ground_truth import GroundTruth, SurfaceQuery, closest_points_on_triangles
 from osvp_jax.world.objects import (
     BUILTIN_OBJECTS,
@@ -39,6 +39,7 @@ __all__ = [
     "make_scene",
     "normalize_mesh",
     "render",
+    "render_with_mask",
     "rotation_up_to_z",
     "shared_objects",
 ]

@@ -141,7 +141,12 @@ def _check_pose(T) -> np.ndarray:
     return T
 
 
-def render(
+def render(scene: Scene, pose, intrinsics: Intrinsics | None = None, **kwargs) -> Frame:
+    """Render one RGB-D frame of `scene` from the eye-in-hand camera (see `render_with_mask` for the arguments)."""
+    return render_with_mask(scene, pose, intrinsics, **kwargs)[0]
+
+
+def render_with_mask(
     scene: Scene,
     pose,
     intrinsics: Intrinsics | None = None,
@@ -150,8 +155,8 @@ def render(
     key=None,
     q=None,
     time: float = 0.0,
-) -> Frame:
-    """Render one RGB-D frame of `scene` from the eye-in-hand camera.
+) -> tuple[Frame, np.ndarray]:
+    """Render one RGB-D frame of `scene` and the ground-truth mask of its pixels on the object.
 
     Args:
       scene: a Scene from `make_scene`.
@@ -164,7 +169,8 @@ def render(
       time: time stamp of the frame [s].
     Returns:
       Frame(depth (H, W) float32 z-depth [m], 0 = invalid; intrinsics; T_world_cam (4, 4) float64;
-      time; rgb (H, W, 3) uint8).
+      time; rgb (H, W, 3) uint8), and object_mask (H, W) bool: valid pixels whose ray hit the object
+      (ground truth: for metrics such as PDSA, never for the planner).
     """
     intrinsics = Intrinsics.realsense_d435() if intrinsics is None else intrinsics
     pose_arr = np.asarray(pose, np.float64)
@@ -230,7 +236,8 @@ def render(
     colour = palette.astype(np.float32)[np.where(hit, geomid, -1)]
     rgb = np.clip(colour * shade[:, None] + 0.5, 0, 255).astype(np.uint8)
     H, W = intrinsics.height, intrinsics.width
-    return Frame(depth=depth.reshape(H, W), intrinsics=intrinsics, T_world_cam=T_world_cam, time=float(time), rgb=rgb.reshape(H, W, 3))
+    frame = Frame(depth=depth.reshape(H, W), intrinsics=intrinsics, T_world_cam=T_world_cam, time=float(time), rgb=rgb.reshape(H, W, 3))
+    return frame, (valid & (geomid == scene.object_geom)).reshape(H, W)
 
 
 def default_view(scene: Scene, distance: float = 0.45, elevation_deg: float = 35.0, azimuth_deg: float = 180.0) -> np.ndarray:
