@@ -89,6 +89,23 @@ def test_duplicate_vertices_are_merged():
     assert not split.is_watertight
     obj = world.load_object(split)
     assert obj.closed and len(obj.mesh.vertices) == 8
+    inverted = trimesh.Trimesh(box.vertices, box.faces[:, ::-1], process=False)  # inward normals
+    obj = world.load_object(inverted)
+    assert obj.mesh.volume == pytest.approx(1e-3, rel=1e-9)
+    assert world.GroundTruth(obj.mesh).sdf(np.array([0.0, 0.0, 0.05])) == pytest.approx(-0.05, abs=1e-12)
+
+
+def test_overlapping_closed_shells_are_fused():
+    a = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    b = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    b.apply_translation((0.05, 0.0, 0.0))  # overlaps a by half
+    obj = world.load_object(trimesh.util.concatenate([a, b]))
+    assert obj.closed and obj.mesh.body_count == 1
+    # The union's volume, not the sum (manifold3d works in float32: vertices round by ~1e-8 m).
+    assert obj.mesh.volume == pytest.approx(1.5e-3, rel=1e-6)
+    # Inside the overlap, 0.05 m from the union's top face; the original inner faces are gone.
+    centre = obj.mesh.bounds.mean(axis=0)
+    assert world.GroundTruth(obj.mesh).sdf(centre) == pytest.approx(-0.05, abs=1e-7)
 
 
 def test_bad_input_gives_clear_errors(tmp_path):

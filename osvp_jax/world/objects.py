@@ -10,7 +10,8 @@ Normalisation (`normalize_mesh`), in order:
      duck.glb look open until merged), drop degenerate and duplicate faces and unused vertices;
   3. rotate the file's up axis onto +z;
   4. if the mesh is several closed shells, fuse them into one closed surface by a boolean union
-     (manifold3d), so that the ground-truth signed distance is that of the union;
+     (manifold3d, in float32: vertices move by about 1e-7 of the object's size), so that the
+     ground-truth signed distance is that of the union;
   5. scale so that the longest bounding-box extent equals `size_m` (None: the file is in metres);
      a closed mesh with inward normals is inverted;
   6. move the bottom centre of the bounding box to the origin.
