@@ -19,6 +19,7 @@ import json
 import mujoco
 import numpy as np
 import pytest
+import trimesh
 
 from tests.conftest import REPO, shared_path
 
@@ -57,14 +58,8 @@ def test_json_format_and_bodies():
 
 # ----------------------------------------------------------------------------- (b) coverage
 def _sample_triangles(v, f, n, rng):
-    t = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    idx = rng.choice(len(f), size=n, p=area / area.sum())
-    a, b = rng.random(n), rng.random(n)
-    flip = a + b > 1
-    a[flip], b[flip] = 1 - a[flip], 1 - b[flip]
-    t = t[idx]
-    return t[:, 0] + a[:, None] * (t[:, 1] - t[:, 0]) + b[:, None] * (t[:, 2] - t[:, 0])
+    mesh = trimesh.Trimesh(vertices=v, faces=f, process=False)
+    return trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(2**31)))[0]
 
 
 def _sample_box(half, n, rng):

@@ -62,6 +62,9 @@ SEED = 0
 
 
 # ----------------------------------------------------------------------------- geometry helpers
+MIN_RADIUS = 0.005  # m
+
+
 def quat_to_mat(q):
     w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
     return np.array(
@@ -83,14 +86,9 @@ def box_mesh(half, pos, quat):
 
 
 def sample_surface(tris, n, rng):
-    """Area-weighted uniform samples on a triangle soup (F, 3, 3)."""
-    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
-    idx = rng.choice(len(tris), size=n, p=area / area.sum())
-    u, v = rng.random(n), rng.random(n)
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    t = tris[idx]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    """Area-weighted uniform samples on a triangle soup (F, 3, 3), by trimesh, seeded from rng."""
+    soup = trimesh.Trimesh(vertices=tris.reshape(-1, 3), faces=np.arange(3 * len(tris)).reshape(-1, 3), process=False)
+    return trimesh.sample.sample_surface(soup, n, seed=int(rng.integers(2**31)))[0]
 
 
 def winding_number(points, tris, chunk=4096):
@@ -332,7 +330,8 @@ def fit_body(solid, k, rng_seed):
             best = (score, centres.copy(), radii.copy())
     _, centres, radii = best
     centres, radii = refine(solid, centres, radii, pts, dirs)
-    return centres, radii
+    keep = radii >= MIN_RADIUS  # a sphere the others made redundant (shrunk to ~0) is dropped
+    return centres[keep], radii[keep]
 
 
 def report(solid, centres, radii, seed):
@@ -382,7 +381,7 @@ def main(argv=None):
         # round outward so that rounding never uncovers a sample
         centres = np.round(centres, args.decimals)
         radii = np.ceil(radii * 10**args.decimals) / 10**args.decimals + 10.0**-args.decimals
-        rows.append((body, k, notes[body], report(solids[body], centres, radii, 1000 + i)))
+        rows.append((body, len(radii), notes[body], report(solids[body], centres, radii, 1000 + i)))
         for c, r in zip(centres, radii):
             spheres.append(
                 {"body": body, "center": [round(float(x), args.decimals) for x in c], "radius": round(float(r), args.decimals)}
