@@ -45,20 +45,23 @@ def time_calls(fn, repeats: int) -> np.ndarray:
     return np.array(times)
 
 
+def compile_and_time(single, Q: np.ndarray, repeats: int):
+    """jit(vmap(single)) over Q: (call times [s], compile seconds)."""
+    q = jnp.asarray(Q, jnp.float32)
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(single)).lower(q).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(q))
+    return time_calls(lambda: jax.block_until_ready(compiled(q)), repeats), compile_s
+
+
 def bench_jax(robot, Q: np.ndarray, repeats: int):
     def single(q):
         R, p = fk.link_transforms(robot, q)  # all links
         J = jacobians.geometric_jacobian(robot, q)  # the camera's 6 x 7 Jacobian
         return R, p, J
 
-    run = jax.jit(jax.vmap(single))
-    q = jnp.asarray(Q, jnp.float32)
-    t0 = time.perf_counter()
-    compiled = run.lower(q).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(q))
-    times = time_calls(lambda: jax.block_until_ready(compiled(q)), repeats)
-    return times, compile_s
+    return compile_and_time(single, Q, repeats)
 
 
 def bench_mujoco_c(Q: np.ndarray, repeats: int):
@@ -93,13 +96,7 @@ def bench_mjx(Q: np.ndarray, repeats: int):
         jacp, jacr = mjx._src.support.jac(mx, d, d.site_xpos[site], body)
         return d.xpos, d.xmat, jacp, jacr
 
-    run = jax.jit(jax.vmap(single))
-    q = jnp.asarray(Q, jnp.float32)
-    t0 = time.perf_counter()
-    compiled = run.lower(q).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(q))
-    return time_calls(lambda: jax.block_until_ready(compiled(q)), repeats), compile_s
+    return compile_and_time(single, Q, repeats)
 
 
 def main(argv=None) -> int:
