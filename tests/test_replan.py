@@ -98,7 +98,7 @@ def test_energy_gradients_match_central_differences(x64, paths, start, k_near):
         coverage_points=jnp.asarray(surf), coverage_weights=jnp.asarray([1.0, 0.5, 2.0]), coverage_sigma=0.1,
         coverage_cos_fov=0.9,
     )
-    cfg = E.EnergyConfig(terms=FD_TERMS, n_near_spheres=k_near)
+    cfg = E.EnergyConfig(terms=FD_TERMS, sphere_queries=k_near)
     ctx = E.Context(sdf, robot, params, cfg)
     win = W.extract(q_path, start, 6)
 
@@ -116,7 +116,7 @@ def test_energy_gradients_match_central_differences(x64, paths, start, k_near):
         scale = float(jnp.linalg.norm(J_ad[i]))
         assert scale > 1e-6, f"{term}: gradient vanishes at the test point, the check would be empty"
         rel = float(jnp.linalg.norm(J_ad[i] - J_fd[i])) / scale
-        assert rel <= 1e-5, f"{term} (n_near_spheres={k_near}): relative error {rel:.2e}"
+        assert rel <= 1e-5, f"{term} (sphere_queries={k_near}): relative error {rel:.2e}"
 
 
 def test_bounded_collision_equals_exact_when_the_bound_ball_is_the_object(x64, paths):
@@ -127,7 +127,7 @@ def test_bounded_collision_equals_exact_when_the_bound_ball_is_the_object(x64, p
     win = W.extract(jnp.asarray(paths["good"], jnp.float64), 5, 20)
     values = jax.jit(
     lambda win, sdf, robot, params: jnp.stack(
-        [E.collision(win, E.Context(sdf, robot, params, E.EnergyConfig(n_near_spheres=k))) for k in (None, 4, 16)]
+        [E.collision(win, E.Context(sdf, robot, params, E.EnergyConfig(sphere_queries=k))) for k in (None, 4, 16)]
     )
     )(win, sdf, robot, params)
     np.testing.assert_allclose(values[1:], values[0], rtol=1e-10)
@@ -143,7 +143,9 @@ def test_replanner_restores_standoff_and_orientation(robot, paths, sdf, rp):
     np.testing.assert_allclose(e_dist0, 0.03, atol=1e-4)  # the set-up: standoff off by 3 cm,
     np.testing.assert_allclose(e_orient0, 1 - np.cos(np.deg2rad(20.0)), atol=2e-3)  # camera tilted ~20 deg
     state = rp.init(q0, sdf, robot)
-    state = rp.run(state, sdf, robot, replan.ReplanParams(), n_steps=2700)  # 9 sweeps of 3 window positions
+    params = replan.ReplanParams()
+    for _ in range(2700):  # 9 sweeps of 3 window positions, 100 steps each
+        state, _ = rp.step(state, sdf, robot, params)
     q = np.asarray(state.q)
     e_dist, e_orient = map(np.asarray, rp.errors(q, sdf, robot))
     assert np.abs(e_dist).max() < 2e-3, f"MDE {np.abs(e_dist).mean():.2e} m, max {np.abs(e_dist).max():.2e} m"
@@ -211,12 +213,18 @@ def test_weights_params_sdf_and_learning_rate_do_not_recompile(robot, paths, sdf
     np.testing.assert_allclose(np.asarray(s2.q - q0), 2.0 * np.asarray(s1.q - q0), rtol=1e-3, atol=1e-7)
 
 
-def test_coverage_term_pulls_cameras_toward_unseen_points(robot, paths, sdf):
-    """Beyond the paper: with the flag on, the view score of a weighted surface point grows."""
+@pytest.fixture(scope="module")
+def rpc():
+    """A small solver (smoothing, limits and the coverage term) whose compiled `run` tests share."""
     cfg = replan.ReplanConfig(
         coverage=True, nullspace=False, energy=replan.EnergyConfig(terms=("ten", "curv", "limits"))
     )
-    rpc = replan.make_replanner(cfg)
+    return replan.make_replanner(cfg)
+
+
+def test_coverage_term_pulls_cameras_toward_unseen_points(robot, paths, sdf, rpc):
+    """Beyond the paper: with the flag on, the view score of a weighted surface point grows."""
+    cfg = rpc.config
     az, el = np.deg2rad(60.0), np.deg2rad(20.0)  # beyond the arc's end (45 deg), lower than it (65 deg)
     target = SPHERE_CENTER + SPHERE_RADIUS * np.array([-np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     params = replan.ReplanParams(
@@ -239,7 +247,7 @@ def test_coverage_term_pulls_cameras_toward_unseen_points(robot, paths, sdf):
 # ---- bad input ----------------------------------------------------------------------------------------
 
 
-def test_bad_input_gives_clear_errors(robot, paths, sdf, rp):
+def test_bad_input_gives_clear_errors(robot, paths, sdf, rp, rpc):
     q = paths["good"]
     bad = q.copy()
     bad[7, 2] = np.nan
@@ -256,8 +264,8 @@ def test_bad_input_gives_clear_errors(robot, paths, sdf, rp):
     nan_sdf = jax.tree.map(lambda a: a + np.nan, sdf)  # same function and shapes: no recompilation
     with pytest.raises(ValueError, match="sdf returned nan"):
         rp.init(q, nan_sdf, robot)
-    with pytest.raises(ValueError, match="n_near_spheres"):
-        replan.make_replanner(replan.ReplanConfig(energy=replan.EnergyConfig(n_near_spheres=8))).init(q, sdf, robot)
+    with pytest.raises(ValueError, match="sphere_queries"):
+        replan.make_replanner(replan.ReplanConfig(energy=replan.EnergyConfig(sphere_queries=8))).init(q, sdf, robot)
     with pytest.raises(ValueError, match="window must be a positive int"):
         replan.ReplanConfig(window=0)
     # An SDF that turns NaN mid-run: the step is rejected, nothing NaN is written, run() says why.
@@ -265,8 +273,11 @@ def test_bad_input_gives_clear_errors(robot, paths, sdf, rp):
     stepped, info = rp.step(state, nan_sdf, robot, replan.ReplanParams())
     assert not bool(info.finite) and int(stepped.n_rejected) == 1
     np.testing.assert_array_equal(stepped.q, state.q)
-    with pytest.raises(ValueError, match="SDF returned NaN"):
-        rp.run(state, nan_sdf, robot, replan.ReplanParams(), n_steps=3)
+    # run() reports rejected steps (checked with the small solver rpc, whose run is compiled anyway; its
+    # terms do not read the SDF, so the NaN enters through a weight)
+    params = replan.ReplanParams().with_weights(ten=np.nan)
+    with pytest.raises(ValueError, match="non-finite energy or gradient"):
+        rpc.run(rpc.init(q, sdf, robot, params), sdf, robot, params, n_steps=3)
 
 
 # ---- analytic SDFs ---------------------------------------------------------------------------------------
@@ -281,8 +292,25 @@ def test_analytic_sdfs(x64):
     np.testing.assert_allclose(both(x), np.minimum(box(x), ball(x)), atol=0)
     table = analytic_sdf.half_space(jnp.array([0.0, 0.0, 0.1]), jnp.array([0.0, 0.0, 2.0]))
     np.testing.assert_allclose(table(x), x[:, 2] - 0.1, atol=1e-15)
+    at = jnp.concatenate([x, jnp.array([[1.0, 0.0, 0.0]])])
     for phi in (box, ball, both):  # NaN-free gradients, also at the centres and medial axes
-        g = jax.vmap(jax.grad(lambda p: phi(p[None])[0]))(jnp.concatenate([x, jnp.array([[1.0, 0.0, 0.0]])]))
+        g = jax.jit(jax.vmap(jax.grad(lambda p, f: f(p[None])[0]), (0, None)))(at, phi)
         assert bool(jnp.all(jnp.isfinite(g)))
     with pytest.raises(ValueError, match="radius must be positive"):
         analytic_sdf.sphere(jnp.zeros(3), -1.0)
+
+
+def test_fixed_normal_gradient_is_the_papers_chain_rule(x64, paths):
+    """normal_gradient=False: grad of G(chi_orient) is G'(chi) J_z^T n (Sec. IV-D 2 a)."""
+    robot = kinematics.load_panda(dtype=jnp.float64)
+    sdf = analytic_sdf.sphere(jnp.asarray(SPHERE_CENTER), SPHERE_RADIUS)
+    params = replan.ReplanParams()
+    ctx = E.Context(sdf, robot, params, E.EnergyConfig(terms=("orient",), normal_gradient=False))
+    q = jnp.asarray(paths["tilted"][:8], jnp.float64)
+    win = W.extract(q, 0, 8)
+    g = jax.jit(jax.grad(lambda x: E.orientation(W.with_inner(win, x), ctx)))(win.inner)
+    _, e_orient, _, p = E.camera_errors(ctx, q)
+    n = (np.asarray(p) - SPHERE_CENTER) / np.linalg.norm(np.asarray(p) - SPHERE_CENTER, axis=1, keepdims=True)
+    J_z = np.asarray(robot.axis_jacobian(q))
+    expected = np.asarray(replan.groove_derivative(e_orient, params.groove_orient))[:, None] * np.einsum("wij,wi->wj", J_z, n)
+    np.testing.assert_allclose(g, expected, rtol=1e-9, atol=1e-12)

@@ -93,14 +93,18 @@ class ReplanParams:
 
 @dataclasses.dataclass(frozen=True)
 class EnergyConfig:
-    """Static choices of the energy (hashable): which terms are on; how many collision spheres per
-    waypoint are queried exactly (None: all; k: the k with the smallest lower bound on phi - r, the
-    rest priced at that bound, which needs `ReplanParams.bound_center/bound_radius`, a ball around the
-    object, to be informative for the links far from the camera); which links the table term skips
-    (link0's spheres reach below the base plane)."""
+    """Static choices of the energy (hashable): which terms are on; how many exact SDF queries a
+    window spends on collision spheres (None: all w x S; k: the k (waypoint, sphere) pairs with the
+    smallest lower bound on phi - r, the rest priced at that bound, which needs
+    `ReplanParams.bound_center/bound_radius`, a ball around the object, to be informative for the
+    links far from the camera); normal_gradient: differentiate n(p(q)) too (True, the gradient of
+    the energy as written) or hold n fixed as in the paper's chain rule grad chi_orient = J_z^T n
+    (Sec. IV-D 2 a; no second derivatives of the SDF); which links the table term skips (link0's
+    spheres reach below the base plane)."""
 
     terms: tuple[str, ...] = ("ten", "curv", "dist", "orient", "collision", "table", "limits")
-    n_near_spheres: int | None = None
+    sphere_queries: int | None = None
+    normal_gradient: bool = True
     table_skip_links: tuple[int, ...] = (0,)
 
 
@@ -200,6 +204,8 @@ def camera_errors(ctx: Context, q: jax.Array, kin: WindowKinematics | None = Non
     else:
         p, z, phi, grad = kin.p_cam, kin.z_cam, kin.phi_cam, kin.grad_cam
     n = safe_normalize(grad)
+    if not ctx.config.normal_gradient:
+        n = jax.lax.stop_gradient(n)
     e_orient = 1.0 + jnp.sum(z * n, axis=-1)
     return phi - ctx.params.d_star, e_orient, phi, p
 
@@ -229,8 +235,9 @@ def distance(window: Window, ctx: Context) -> jax.Array:
 
 
 def orientation(window: Window, ctx: Context) -> jax.Array:
-    """Eqs. (5), (10), (13): sum_i G(1 - z_c(q_i) . (-n(p(q_i)))). The normal's dependence on q (the
-    SDF's Hessian) is differentiated too, so the gradient is that of the energy as written."""
+    """Eqs. (5), (10), (13): sum_i G(1 - z_c(q_i) . (-n(p(q_i)))). By default the normal's dependence
+    on q (the SDF's Hessian) is differentiated too, so the gradient is that of the energy as written;
+    `EnergyConfig.normal_gradient = False` holds n fixed (the paper's J_z^T n)."""
     _, e_orient, _, _ = camera_errors(ctx, window.inner, _kin(window, ctx))
     return jnp.sum(groove(e_orient, ctx.params.groove_orient))
 
@@ -245,23 +252,23 @@ def _sphere_lower_bounds(ctx: Context, centers, radii, phi_cam, p_cam):
 
 def collision(window: Window, ctx: Context) -> jax.Array:
     """Sec. IV-D d: sum_i sum_s exp(-(phi(c_s(q_i)) - r_s) / tau) over the collision spheres, radius
-    aware (overflow-free exponential). With `n_near_spheres = k` only the k spheres of each waypoint
-    with the smallest lower bound on phi - r are queried exactly; the others are priced at their
-    bound (an upper bound on their penalty, e^-(bound/tau), negligible when they are far)."""
+    aware (overflow-free exponential). With `sphere_queries = k` the SDF is queried exactly only at
+    the k (waypoint, sphere) pairs of the window with the smallest lower bound on phi - r; the others
+    are priced at their bound (an upper bound on their penalty, e^-(bound/tau), negligible when far)."""
     robot, tau = ctx.robot, ctx.params.tau
     kin = _kin(window, ctx)
     centers = kin.centers  # (w, S, 3)
     radii = robot.sphere_radii
     w, S = centers.shape[:2]
-    k = ctx.config.n_near_spheres
-    if k is None or k >= S:
+    k = ctx.config.sphere_queries
+    if k is None or k >= w * S:
         phi = ctx.sdf(centers.reshape(-1, 3)).reshape(w, S)
         return jnp.sum(soft_exp(-(phi - radii) / tau))
-    bound = _sphere_lower_bounds(ctx, centers, radii, kin.phi_cam, kin.p_cam)
-    _, idx = jax.lax.top_k(-jax.lax.stop_gradient(bound), k)  # (w, k)
-    near = jnp.take_along_axis(centers, idx[..., None], axis=1)  # (w, k, 3)
-    phi_near = ctx.sdf(near.reshape(-1, 3)).reshape(w, k) - radii[idx]
-    chosen = jnp.zeros((w, S), bool).at[jnp.arange(w)[:, None], idx].set(True)
+    bound = _sphere_lower_bounds(ctx, centers, radii, kin.phi_cam, kin.p_cam).reshape(-1)
+    _, idx = jax.lax.top_k(-jax.lax.stop_gradient(bound), k)  # (k,) over all waypoints and spheres
+    radii_flat = jnp.tile(radii, w)
+    phi_near = ctx.sdf(centers.reshape(-1, 3)[idx]) - radii_flat[idx]
+    chosen = jnp.zeros((w * S,), bool).at[idx].set(True)
     far = jnp.where(chosen, 0.0, soft_exp(-bound / tau))
     return jnp.sum(soft_exp(-phi_near / tau)) + jnp.sum(far)
 

@@ -57,9 +57,9 @@ class ReplanConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"ReplanConfig.{name} must be a positive int, got {value!r}")
-        k = self.energy.n_near_spheres
+        k = self.energy.sphere_queries
         if k is not None and (not isinstance(k, int) or k < 1):
-            raise ValueError(f"EnergyConfig.n_near_spheres must be None or a positive int, got {k!r}")
+            raise ValueError(f"EnergyConfig.sphere_queries must be None or a positive int, got {k!r}")
 
     def energy_config(self) -> EnergyConfig:
         terms = self.energy.terms
@@ -259,11 +259,11 @@ def make_replanner(config: ReplanConfig = ReplanConfig(), optimizer: optax.Gradi
         """Check q_path ((N, n) or (B, N, n) [rad], finite, within limits, N >= window) and the SDF, and
         start the solver there. `learning_rate` sets eta of an inject_hyperparams optimizer."""
         sdf = as_sdf(sdf)
-        if config.energy.n_near_spheres is not None and not float(params.bound_radius) < 100.0:
+        if config.energy.sphere_queries is not None and not float(params.bound_radius) < 100.0:
             raise ValueError(
-                "EnergyConfig.n_near_spheres prices far collision spheres at a lower bound on phi; set "
+                "EnergyConfig.sphere_queries prices far collision spheres at a lower bound on phi; set "
                 "ReplanParams.bound_center and bound_radius [m] to a ball around the object (got "
-                f"bound_radius={float(params.bound_radius)}), or use n_near_spheres=None"
+                f"bound_radius={float(params.bound_radius)}), or use sphere_queries=None"
             )
         q = _check_path(q_path, robot, config)
         check_sdf(sdf, q, robot)
@@ -298,7 +298,8 @@ def make_replanner(config: ReplanConfig = ReplanConfig(), optimizer: optax.Gradi
             raise ValueError(
                 f"{int(rejected.sum())} replanning steps had a non-finite energy or gradient and were not "
                 "applied: the SDF returned NaN or inf near the path (its value or gradient at a camera "
-                "position or collision sphere); the path was left at its last finite values"
+                "position or collision sphere), or a weight/param is not finite; the path was left at its "
+                "last finite values"
             )
         return out
 
