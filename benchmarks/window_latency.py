@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -96,7 +97,15 @@ def _paths(robot, batch: int) -> np.ndarray:
 
 def device_name() -> str:
     d = jax.devices()[0]
-    return getattr(d, "device_kind", str(d)) + ("" if d.platform != "cpu" else f" ({platform.processor() or 'cpu'})")
+    if d.platform != "cpu":
+        return getattr(d, "device_kind", str(d))
+    model = platform.processor() or "cpu"
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        model = next(line.split(":", 1)[1].strip() for line in lines if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"cpu: {model}, {os.cpu_count()} cores"
 
 
 def bench_one(robot, sdf_name, sdf, variant, batch, n_rep):
@@ -125,7 +134,7 @@ def bench_one(robot, sdf_name, sdf, variant, batch, n_rep):
         device=device_name(), backend=jax.default_backend(), sdf=sdf_name, variant=variant, batch=batch,
         window=WINDOW, median_ms=1e3 * median, p90_ms=1e3 * float(np.percentile(times, 90)), compile_s=compile_s,
         waypoint_updates_per_s=batch * WINDOW / median, n_rep=n_rep,
-        speedup_vs_paper=PAPER_S_PER_WINDOW_STEP / median,
+        speedup_vs_paper=PAPER_S_PER_WINDOW_STEP / (median / batch),  # per window step
     )
 
 
@@ -147,7 +156,7 @@ def main(argv=None):
     }
     records = []
     print(f"backend {jax.default_backend()}, device {device_name()}; paper: {PAPER_S_PER_WINDOW_STEP * 1e3:.0f} ms per window step")
-    print(f"{'sdf':9s} {'variant':8s} {'batch':>6s} {'median ms':>10s} {'p90 ms':>9s} {'compile s':>10s} {'wp-upd/s':>11s} {'x paper':>8s}")
+    print(f"{'sdf':9s} {'variant':20s} {'batch':>6s} {'median ms':>10s} {'p90 ms':>9s} {'compile s':>10s} {'wp-upd/s':>11s} {'x paper':>8s}")
     for sdf_name in args.sdf.split(","):
         for variant in args.variants.split(","):
             for batch in batches:
@@ -156,7 +165,7 @@ def main(argv=None):
                 rec = bench_one(robot, sdf_name, sdfs[sdf_name], variant, batch, n_rep)
                 records.append(rec)
                 print(
-                    f"{sdf_name:9s} {variant:8s} {batch:6d} {rec['median_ms']:10.3f} {rec['p90_ms']:9.3f} "
+                    f"{sdf_name:9s} {variant:20s} {batch:6d} {rec['median_ms']:10.3f} {rec['p90_ms']:9.3f} "
                     f"{rec['compile_s']:10.2f} {rec['waypoint_updates_per_s']:11.3g} {rec['speedup_vs_paper']:8.0f}",
                     flush=True,
                 )

@@ -242,6 +242,12 @@ def test_coverage_term_pulls_cameras_toward_unseen_points(robot, paths, sdf, rpc
     off = params.with_weights(coverage=0.0)
     state0 = rpc.run(rpc.init(q0, sdf, robot, off), sdf, robot, off, n_steps=300)
     assert abs(score(state0.q) - score(q0)) < 0.1 * score(q0)  # weight 0: smoothing alone does not seek it
+    # run_batched == run path by path (one compiled loop for both paths)
+    qs = np.stack([q0, paths["tilted"]])
+    both = rpc.run_batched(rpc.init(qs, sdf, robot, params), sdf, robot, params, n_steps=120)
+    for b in range(2):
+        one = rpc.run(rpc.init(qs[b], sdf, robot, params), sdf, robot, params, n_steps=120)
+        np.testing.assert_allclose(both.q[b], one.q, rtol=0, atol=2e-6)
 
 
 # ---- bad input ----------------------------------------------------------------------------------------
