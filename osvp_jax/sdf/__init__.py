@@ -1,0 +1,30 @@
+"""The SDF stage: neural signed distance fields learned from depth frames, iSDF-style (ref. [20]).
+
+`fit_prior(frame)` gives the geometric prior M_p from one frame (Section IV-B); `OnlineMap.update`
+learns M_c from the stream of frames (Section IV-D). Both return an `SDFMap` with phi, grad phi and
+normal queries (Eqs. (3)-(5)), `as_function()` for jitted consumers, a marching-cubes mesh and a
+voxelization. This stage reads the world only through `osvp_jax.frames.Frame`.
+"""
+
+from osvp_jax.sdf.maps import (
+    BadFrameError,
+    MapConfig,
+    OnlineMap,
+    Region,
+    SDFMap,
+    UpdateInfo,
+    cpu_preset,
+    fit_prior,
+    isdf_preset,
+)
+from osvp_jax.sdf.mesh import VoxelGrid, extract_mesh, voxelize
+from osvp_jax.sdf.network import NetworkConfig, SDFParams, cpu_network, init_params, isdf_network, sdf
+from osvp_jax.sdf.query import as_function, safe_normalize, sdf_apply, sdf_normals, sdf_values, sdf_values_and_grads
+from osvp_jax.sdf.training import LossParams, SampleConfig
+
+__all__ = [
+    "BadFrameError", "LossParams", "MapConfig", "NetworkConfig", "OnlineMap", "Region", "SDFMap", "SDFParams",
+    "SampleConfig", "UpdateInfo", "VoxelGrid", "as_function", "cpu_network", "cpu_preset", "extract_mesh",
+    "fit_prior", "init_params", "isdf_network", "isdf_preset", "safe_normalize", "sdf", "sdf_apply", "sdf_normals",
+    "sdf_values", "sdf_values_and_grads", "voxelize",
+]  # fmt: skip

@@ -1,0 +1,471 @@
+"""The two uses of one training code path: the prior M_p from one frame (`fit_prior`, Section IV-B)
+and the online map M_c from the stream of frames (`OnlineMap`, Section IV-D).
+
+How the prior closes the shape behind the visible surface (one frame sees only the front):
+
+1. *Object region.* phi = max(network, box SDF of the region): outside the region box phi > 0
+   (free space), so the zero level set is bounded and marching cubes over a grid that covers the
+   region returns a closed mesh. By default the region is the bounding box of the visible points
+   and their mirror images (below), plus `region_margin`.
+2. *Closing prior (mirror symmetry).* Each visible point p_i is mirrored through the plane
+   perpendicular to the mean viewing direction a at the depth of the farthest visible point
+   (t_max): the assumed back surface lies 2 (t_max - t_i) behind p_i along a (at least
+   `min_thickness`). Along each ray, samples between the front and this back surface are inside
+   (negative bound), samples beyond it outside again; both front and back points enter the
+   batch-distance bound.
+3. *Free space around the silhouette.* Samples spread over the region are projected into the
+   frame: in front of the measured depth, or on a pixel without an object (or, with
+   `invalid_is_free`, without a measurement) they are free; between front and back, inside.
+
+The online map uses the same step without 2 and 3: iSDF's multi-view mode with keyframes and a
+replay window (the latest `n_recent` frames + `n_keyframes` keyframes drawn by their loss).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from osvp_jax.frames import Frame, backproject
+from osvp_jax.sdf import query
+from osvp_jax.sdf.network import NetworkConfig, SDFParams, cpu_network, init_params, isdf_network
+from osvp_jax.sdf.training import (
+    BIG,
+    LossParams,
+    ProjectionImage,
+    RayStore,
+    SampleConfig,
+    init_state,
+    loss_params,
+    make_optimizer,
+    render_depth,
+    train_steps,
+)
+
+_OPTIMIZER = make_optimizer()  # one object: a static argument that never changes identity
+
+
+class BadFrameError(ValueError):
+    """A frame that cannot be used: no valid depth, a bad pose, or no measurement of the object."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """Axis-aligned object region in the world frame: centre and half extents [m]."""
+
+    center: tuple[float, float, float]
+    half_extent: tuple[float, float, float]
+
+    def __post_init__(self):
+        c, h = np.asarray(self.center, float), np.asarray(self.half_extent, float)
+        if c.shape != (3,) or h.shape != (3,) or not (np.all(np.isfinite(c)) and np.all(np.isfinite(h))):
+            raise ValueError(f"Region needs finite 3-vectors, got center={self.center}, half_extent={self.half_extent}")
+        if np.any(h <= 0):
+            raise ValueError(f"Region.half_extent must be positive, got {self.half_extent}")
+
+    @classmethod
+    def from_points(cls, p_world: np.ndarray, margin: float) -> Region:
+        lo, hi = p_world.min(0) - margin, p_world.max(0) + margin
+        return cls(tuple((lo + hi) / 2), tuple(np.maximum((hi - lo) / 2, 1e-3)))
+
+    @property
+    def lo(self) -> np.ndarray:
+        return np.asarray(self.center) - np.asarray(self.half_extent)
+
+    @property
+    def hi(self) -> np.ndarray:
+        return np.asarray(self.center) + np.asarray(self.half_extent)
+
+    def contains(self, p: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        return np.all((p >= self.lo - tol) & (p <= self.hi + tol), axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class MapConfig:
+    """Network, samples and schedule of an SDF map. Hashable; the floats become arrays at call time."""
+
+    network: NetworkConfig
+    samples: SampleConfig
+    rays_stored: int = 2048  # rays kept per frame (sets the ray store's shape)
+    max_keyframes: int = 16
+    steps_keyframe: int = 60  # steps after a new keyframe
+    steps_frame: int = 10  # steps after an ordinary frame
+    prior_steps: int = 300  # steps of fit_prior
+    prior_rays: int = 200  # fit_prior: rays per step
+    prior_back: int = 4  # fit_prior: samples per ray around the assumed back surface
+    prior_region: int = 256  # fit_prior: samples per step spread over the region
+    keyframe_rays: int = 400  # test rays of the keyframe check
+    keyframe_tol: float = 0.12  # relative depth error counted as "explained"
+    keyframe_fraction: float = 0.65  # keyframe if fewer than this fraction is explained
+    min_object_rays: int = 20  # fewer object rays: the frame misses the object
+    learning_rate: float = 4e-4
+    weight_decay: float = 0.012
+    truncation: float = 0.1
+    trunc_weight: float = 30.0
+    eik_weight: float = 0.27
+    eik_apply_dist: float = 0.1
+    grad_weight: float = 0.02
+    surface_sigma: float = 0.1
+    behind: float = 0.1
+    region_margin: float = 0.03  # prior: around the visible + mirrored points [m]
+    min_thickness: float = 0.02  # prior: least assumed depth of the object behind a visible point [m]
+    invalid_is_free: bool = True  # prior: pixels without depth look through free space
+
+    def loss_params(self, dtype=jnp.float32) -> LossParams:
+        return loss_params(self.truncation, self.trunc_weight, self.eik_weight, self.eik_apply_dist,
+                           self.grad_weight, self.surface_sigma, self.behind, dtype)  # fmt: skip
+
+
+def isdf_preset() -> MapConfig:
+    """iSDF's Franka configuration: 6 x 256 network, 5-frame window x 200 rays x 27 samples."""
+    return MapConfig(network=isdf_network(), samples=SampleConfig(), prior_steps=200)
+
+
+def cpu_preset() -> MapConfig:
+    """The CPU preset: 4 x 64 network and object-scale sampling (benchmarks/README.md has the numbers)."""
+    return MapConfig(
+        network=cpu_network(),
+        samples=SampleConfig(n_recent=2, n_keyframes=2, rays_per_frame=64, n_stratified=6, n_surface=6),
+        steps_keyframe=20,
+        steps_frame=6,
+        prior_steps=250,
+        prior_rays=128,
+        learning_rate=2e-3,
+        weight_decay=1e-4,
+        truncation=0.03,
+        trunc_weight=30.0,
+        eik_weight=0.3,
+        eik_apply_dist=0.0,
+        surface_sigma=0.015,
+        behind=0.03,
+    )
+
+
+def prior_samples(config: MapConfig) -> SampleConfig:
+    """The one-frame variant of the config's samples: one window slot, back-surface and region samples."""
+    return dataclasses.replace(config.samples, n_recent=1, n_keyframes=0, rays_per_frame=config.prior_rays,
+                               n_back=config.prior_back, n_region=config.prior_region)  # fmt: skip
+
+
+class FrameRays(NamedTuple):
+    origin: np.ndarray
+    direction: np.ndarray
+    depth: np.ndarray
+    back: np.ndarray
+    t_near: np.ndarray
+    t_far: np.ndarray
+    n_object: int
+    points_object: np.ndarray  # (n, 3) measured object points
+    back_object: np.ndarray  # (n, 3) assumed back points (prior) or empty
+
+
+def check_frame(frame: Frame, name: str = "frame") -> None:
+    """Raise BadFrameError naming what is wrong with `frame`."""
+    if not isinstance(frame, Frame):
+        raise BadFrameError(f"{name} must be an osvp_jax.frames.Frame, got {type(frame).__name__}")
+    T = np.asarray(frame.T_world_cam, float)
+    if not np.all(np.isfinite(T)):
+        raise BadFrameError(f"{name}.T_world_cam has non-finite entries")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or abs(np.linalg.det(R) - 1) > 1e-3:
+        raise BadFrameError(f"{name}.T_world_cam's rotation is not orthonormal")
+    valid = frame.valid()
+    if not valid.any():
+        raise BadFrameError(f"{name}.depth has no valid pixel (all {valid.size} are 0, NaN or inf)")
+
+
+def _ray_box(o, d, lo, hi):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
+    t1, t2 = (lo - o) * inv, (hi - o) * inv
+    return np.maximum(np.minimum(t1, t2).max(-1), 0.0), np.maximum(t1, t2).min(-1)
+
+
+def frame_rays(frame: Frame, region: Region | None, config: MapConfig, key, closing: bool, name="frame"):
+    """Rays of `frame` that pass through the object region, at most `config.rays_stored` of them.
+
+    With `closing`, the assumed back surface of the prior (mirror through the farthest visible
+    depth along the mean viewing direction) is attached to each object ray. Returns the region
+    actually used (estimated from the points when `region` is None), the FrameRays and the
+    projection image.
+    """
+    check_frame(frame, name)
+    p, d = backproject(frame)
+    T = np.asarray(frame.T_world_cam, float)
+    o = np.broadcast_to(T[:3, 3], p.shape)
+    D = np.linalg.norm(p - o, axis=-1)
+    is_obj = np.ones(len(p), bool) if region is None else region.contains(p, 1e-6)
+    n_obj = int(is_obj.sum())
+    if n_obj < config.min_object_rays:
+        raise BadFrameError(f"{name} misses the object: {n_obj} of {len(p)} valid pixels hit the object region "
+                            f"(need {config.min_object_rays})")  # fmt: skip
+    back = np.full(len(p), BIG)
+    back_pts = np.zeros((0, 3))
+    if closing:
+        a = d[is_obj].mean(0)
+        a /= np.linalg.norm(a)
+        t = (p[is_obj] - o[is_obj]) @ a
+        t_max = np.quantile(t, 0.98)
+        thick = np.maximum(2.0 * (t_max - t), config.min_thickness)
+        back[is_obj] = D[is_obj] + thick / np.maximum(d[is_obj] @ a, 0.2)
+        back_pts = o[is_obj] + back[is_obj, None] * d[is_obj]
+    if region is None:
+        region = Region.from_points(np.concatenate([p[is_obj], back_pts]), config.region_margin)
+        is_obj = region.contains(p, 1e-6)
+    t0, t1 = _ray_box(o, d, region.lo, region.hi)
+    hits = (t1 > t0) & (t0 < D)
+    far = np.where(back < 0.5 * BIG, back, D) + config.behind
+    t_far = np.minimum(far, t1)
+    keep = np.flatnonzero(hits)
+    if len(keep) > config.rays_stored:
+        keep = np.sort(np.asarray(jax.random.permutation(key, len(keep)))[: config.rays_stored])
+        keep = np.flatnonzero(hits)[keep]
+    n = len(keep)
+    R = config.rays_stored
+
+    def pad(a, fill=0.0):
+        out = np.full((R,) + a.shape[1:], fill, np.float32)
+        out[:n] = a[keep]
+        return out
+
+    rays = FrameRays(pad(o), pad(d), pad(D, 1.0), pad(back, BIG), pad(t0), pad(np.maximum(t_far, t0)), n,
+                     p[is_obj], back_pts)  # fmt: skip
+    # Projection image (prior): front and back z-depth per pixel; background surfaces have no inside.
+    K = frame.intrinsics
+    depth_z = np.where(frame.valid(), np.asarray(frame.depth, np.float64), 0.0)
+    back_z = depth_z.copy()
+    if closing:
+        v_idx, u_idx = np.nonzero(frame.valid())
+        obj_pix = region.contains(p, 1e-6) & (back < 0.5 * BIG)
+        bz = ((o + back[:, None] * d - T[:3, 3]) @ T[:3, :3])[:, 2]
+        back_z[v_idx[obj_pix], u_idx[obj_pix]] = bz[obj_pix]
+    img = ProjectionImage(
+        jnp.asarray(depth_z, jnp.float32), jnp.asarray(back_z, jnp.float32), jnp.asarray(T[:3, :3], jnp.float32),
+        jnp.asarray(T[:3, 3], jnp.float32), jnp.asarray([K.fx, K.fy, K.cx, K.cy], jnp.float32),
+        jnp.asarray(bool(config.invalid_is_free)),
+    )  # fmt: skip
+    return region, rays, img
+
+
+def _dummy_image() -> ProjectionImage:
+    z = jnp.zeros((1, 1), jnp.float32)
+    return ProjectionImage(z, z, jnp.eye(3), jnp.zeros(3), jnp.ones(4), jnp.asarray(False))
+
+
+def _store(rays_list: list[FrameRays], R: int) -> RayStore:
+    def stack(field, fill):
+        arrs = [getattr(r, field) for r in rays_list]
+        return jnp.asarray(np.stack(arrs)) if arrs else jnp.full((0, R), fill)
+
+    return RayStore(stack("origin", 0.0), stack("direction", 0.0), stack("depth", 1.0), stack("back", BIG),
+                    stack("t_near", 0.0), stack("t_far", 0.0),
+                    jnp.asarray([_n_rays(r) for r in rays_list], jnp.int32))  # fmt: skip
+
+
+def _n_rays(r: FrameRays) -> int:
+    return int(np.count_nonzero(r.t_far > r.t_near))
+
+
+@dataclasses.dataclass(frozen=True)
+class SDFMap:
+    """A trained SDF: the static architecture and the parameters (weights + region), with queries."""
+
+    network: NetworkConfig
+    params: SDFParams
+    region: Region
+
+    def phi(self, p_world) -> jax.Array:
+        """phi at points (..., 3) [m] (jitted, batched)."""
+        return query.sdf_values(self.network, self.params, jnp.asarray(p_world, self.params.center.dtype))
+
+    def phi_and_grad(self, p_world):
+        """phi (...,) and grad phi (..., 3) by autodiff."""
+        return query.sdf_values_and_grads(self.network, self.params, jnp.asarray(p_world, self.params.center.dtype))
+
+    def normals(self, p_world) -> jax.Array:
+        """Unit normals grad phi / ||grad phi|| (Eq. (4)); zero where the gradient vanishes."""
+        return query.sdf_normals(self.network, self.params, jnp.asarray(p_world, self.params.center.dtype))
+
+    def as_function(self) -> jax.tree_util.Partial:
+        """The pure, jit-able sdf_fn(p_world (N, 3)) -> (N,); pass it into jitted code as an argument."""
+        return query.as_function(self.network, self.params)
+
+    def mesh(self, voxel_size: float = 0.004):
+        """Marching-cubes mesh of the zero level set over the region (trimesh.Trimesh)."""
+        from osvp_jax.sdf.mesh import extract_mesh
+
+        return extract_mesh(self, voxel_size)
+
+    def voxelize(self, voxel_size: float = 0.005):
+        """Occupancy grid and surface points with normals (osvp_jax.sdf.mesh.VoxelGrid)."""
+        from osvp_jax.sdf.mesh import voxelize
+
+        return voxelize(self, voxel_size)
+
+    def params_finite(self) -> bool:
+        return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(self.params))
+
+
+def fit_prior(frame: Frame, config: MapConfig | None = None, key=None, region: Region | None = None) -> SDFMap:
+    """M_p: the SDF of the object predicted from one depth frame (Section IV-B).
+
+    Args:
+      frame: the initial frame (depth [m], intrinsics, T_world_cam).
+      config: a MapConfig (default `cpu_preset()`); `prior_steps` AdamW steps are taken.
+      key: PRNG key (default key 0); same key and frame give the same parameters.
+      region: the object region; None estimates it from the frame (all valid pixels are the object).
+    Raises BadFrameError for an unusable frame (no valid depth, bad pose, object missed).
+    """
+    config = cpu_preset() if config is None else config
+    key = jax.random.key(0) if key is None else key
+    k_rays, k_init, k_train = jax.random.split(key, 3)
+    region, rays, img = frame_rays(frame, region, config, k_rays, closing=True)
+    params = init_params(config.network, k_init, region.center, region.half_extent)
+    samples = prior_samples(config)
+    state = _init_state(params, config, 1)
+    store = _store([rays], config.rays_stored)
+    state, loss = train_steps(state, params, store, jnp.zeros((1,), jnp.int32), jnp.ones((1,), bool), img,
+                              config.loss_params(), config.prior_steps, k_train, net_cfg=config.network,
+                              cfg=samples, optimizer=_OPTIMIZER)  # fmt: skip
+    if not np.isfinite(float(loss)):
+        warnings.warn("fit_prior: training steps were rejected (non-finite loss); the prior may be poor")
+    return SDFMap(config.network, params._replace(net=state.net), region)
+
+
+def _init_state(params, config: MapConfig, n_slots: int):
+    state = init_state(params, _OPTIMIZER, n_slots)
+    hp = state.opt_state.hyperparams
+    hp["learning_rate"] = jnp.asarray(config.learning_rate, jnp.float32)
+    hp["weight_decay"] = jnp.asarray(config.weight_decay, jnp.float32)
+    return state
+
+
+class UpdateInfo(NamedTuple):
+    used: bool  # False: the frame was skipped (with a warning)
+    keyframe: bool
+    steps: int
+    loss: float  # mean loss of the last step (NaN if skipped)
+    explained: float  # keyframe check: fraction of test rays whose rendered depth was within tolerance
+
+
+class OnlineMap:
+    """M_c: iSDF's multi-view map learned online from a stream of frames (Section IV-D).
+
+    `update(frame)` stores the frame's rays, decides whether it is a keyframe (fewer than
+    `keyframe_fraction` of `keyframe_rays` test rays rendered within `keyframe_tol` relative depth
+    error), and takes `steps_keyframe` or `steps_frame` AdamW steps over the window. Unusable frames
+    are skipped with a warning and leave the map unchanged. `map` is the current SDFMap.
+    """
+
+    def __init__(self, region: Region, config: MapConfig | None = None, key=None):
+        if not isinstance(region, Region):
+            raise TypeError(f"region must be a Region (e.g. the prior's .region), got {type(region).__name__}")
+        self.config = cpu_preset() if config is None else config
+        if self.config.samples.n_recent < 1:
+            raise ValueError("OnlineMap needs config.samples.n_recent >= 1")
+        key = jax.random.key(0) if key is None else key
+        self._key, k_init = jax.random.split(key)
+        self.region = region
+        c = self.config
+        self.n_slots = c.samples.n_recent + c.max_keyframes
+        params = init_params(c.network, k_init, region.center, region.half_extent)
+        self._params = params
+        self._state = _init_state(params, c, self.n_slots)
+        R = c.rays_stored
+        self._rays = {
+            "origin": np.zeros((self.n_slots, R, 3), np.float32),
+            "direction": np.zeros((self.n_slots, R, 3), np.float32),
+            "depth": np.ones((self.n_slots, R), np.float32),
+            "back": np.full((self.n_slots, R), BIG, np.float32),
+            "t_near": np.zeros((self.n_slots, R), np.float32),
+            "t_far": np.zeros((self.n_slots, R), np.float32),
+            "count": np.zeros((self.n_slots,), np.int32),
+        }
+        self._recent: list[int] = []  # slots of the latest frames, newest last
+        self._keyframes: list[int] = []
+        self.n_frames = 0
+        self._lp = c.loss_params()
+
+    @property
+    def map(self) -> SDFMap:
+        return SDFMap(self.config.network, self._params._replace(net=self._state.net), self.region)
+
+    @property
+    def n_keyframes(self) -> int:
+        return len(self._keyframes)
+
+    def _next_key(self):
+        self._key, k = jax.random.split(self._key)
+        return k
+
+    def _put(self, slot: int, rays: FrameRays):
+        for f in ("origin", "direction", "depth", "back", "t_near", "t_far"):
+            self._rays[f][slot] = getattr(rays, f)
+        self._rays["count"][slot] = _n_rays(rays)
+
+    def _explained(self, rays: FrameRays, key) -> float:
+        n = _n_rays(rays)
+        idx = np.asarray(jax.random.randint(key, (self.config.keyframe_rays,), 0, n))
+        t = render_depth(self.map.params, jnp.asarray(rays.origin[idx]), jnp.asarray(rays.direction[idx]),
+                         jnp.asarray(rays.t_near[idx]), jnp.asarray(rays.t_far[idx]), net_cfg=self.config.network)  # fmt: skip
+        D = rays.depth[idx]
+        return float(np.mean(np.abs(np.asarray(t) - D) / D < self.config.keyframe_tol))
+
+    def update(self, frame: Frame) -> UpdateInfo:
+        """Learn from one more frame (incremental). Returns UpdateInfo; skips bad frames with a warning."""
+        c = self.config
+        k_rays, k_check, k_train = jax.random.split(self._next_key(), 3)
+        try:
+            _, rays, _ = frame_rays(frame, self.region, c, k_rays, closing=False)
+        except BadFrameError as err:
+            warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=2)
+            return UpdateInfo(False, False, 0, float("nan"), float("nan"))
+        explained = 0.0 if not self._keyframes else self._explained(rays, k_check)
+        is_kf = explained < c.keyframe_fraction
+        n_recent = c.samples.n_recent
+        slot = self.n_frames % n_recent
+        self._put(slot, rays)
+        self._recent = [s for s in self._recent if s != slot] + [slot]
+        fl = np.asarray(self._state.frame_loss)
+        if is_kf:
+            if len(self._keyframes) < c.max_keyframes:
+                kslot = n_recent + len(self._keyframes)
+                self._keyframes.append(kslot)
+            else:  # replace the best-explained keyframe (lowest loss), never the first
+                kslot = min(self._keyframes[1:], key=lambda s: fl[s])
+            self._put(kslot, rays)
+            fl = fl.copy()
+            fl[kslot] = max(fl.max(), 1.0)
+            self._state = self._state._replace(frame_loss=jnp.asarray(fl))
+        self.n_frames += 1
+        steps = c.steps_keyframe if is_kf else c.steps_frame
+        loss = self._train(steps, k_train)
+        return UpdateInfo(True, bool(is_kf), steps, loss, explained)
+
+    def _train(self, steps: int, key) -> float:
+        c = self.config
+        n_recent = c.samples.n_recent
+        recent = (self._recent * n_recent)[-n_recent:]
+        kf_mask = np.zeros(self.n_slots, bool)
+        kf_mask[self._keyframes] = True
+        store = RayStore(*(jnp.asarray(self._rays[f]) for f in RayStore._fields))
+        self._state, loss = train_steps(self._state, self._params, store, jnp.asarray(recent, jnp.int32),
+                                        jnp.asarray(kf_mask), _dummy_image(), self._lp, int(steps), key,
+                                        net_cfg=c.network, cfg=c.samples, optimizer=_OPTIMIZER)  # fmt: skip
+        return float(loss)
+
+    def train(self, n_steps: int) -> float:
+        """Extra steps over the stored frames without a new one (e.g. while the robot waits).
+
+        Returns the mean loss of the last step. Raises ValueError before the first frame.
+        """
+        if self.n_frames == 0:
+            raise ValueError("OnlineMap.train: no frame yet; call update(frame) first")
+        if int(n_steps) < 0:
+            raise ValueError(f"n_steps must be >= 0, got {n_steps}")
+        return self._train(int(n_steps), self._next_key())
