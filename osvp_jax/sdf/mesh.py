@@ -58,7 +58,9 @@ def extract_mesh(sdf_map, voxel_size: float = 0.004) -> trimesh.Trimesh:
     if not (vol.min() < 0 < vol.max()):
         raise ValueError(f"phi has no zero crossing in the region (min {vol.min():.4f}, max {vol.max():.4f} m)")
     verts, faces, _, _ = skimage.measure.marching_cubes(vol, level=0.0, spacing=(voxel_size,) * 3)
-    mesh = trimesh.Trimesh(verts + lo, faces, process=True)
+    # skimage already shares vertices between faces; trimesh's merging of near vertices would break
+    # the closed surface at near-degenerate triangles, so the mesh is kept as marching cubes made it.
+    mesh = trimesh.Trimesh(verts + lo, faces, process=False)
     if mesh.is_volume and mesh.volume < 0:
         mesh.invert()
     return mesh
