@@ -131,7 +131,7 @@ def cpu_preset() -> MapConfig:
     return MapConfig(
         network=cpu_network(),
         samples=SampleConfig(n_recent=2, n_keyframes=2, rays_per_frame=64, n_stratified=6, n_surface=6),
-        steps_keyframe=20,
+        steps_keyframe=12,
         steps_frame=6,
         prior_steps=250,
         prior_rays=128,

@@ -1,0 +1,212 @@
+"""Benchmark of the SDF stage (issue 4): training step, prior fit, online update, queries.
+
+    python benchmarks/sdf.py [--quick] [--json PATH] [--presets cpu,isdf] [--max-steps N] [--study]
+
+For each preset: seconds per training step (online window), the prior fit from one frame, the
+update per new frame over a 10-frame stream of an analytic sphere (tests/sdf_scenes.py), and the
+query time of phi and phi + grad for 1k and 100k points; compile times separately. `--max-steps N`
+caps every training call at N steps (for the iSDF preset on a CPU, where one step takes seconds): the
+prior fit is scaled by (steps / N), an update gets its left-out steps added at the measured step time;
+such numbers are marked "scaled". `--study` trains candidate
+designs on the same stream until the median |phi| on the observed surface and the median normal
+error reach a target and reports the training time to get there (speed at equal accuracy). Runs unchanged on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from osvp_jax import sdf as S  # noqa: E402
+from osvp_jax.sdf import maps as M  # noqa: E402
+from osvp_jax.sdf import training as T  # noqa: E402
+from tests import sdf_scenes as sc  # noqa: E402  (analytic sphere/box renderer)
+
+
+def _block(x):
+    return jax.block_until_ready(x)
+
+
+def _timed(f, *a, **k):
+    t = time.perf_counter()
+    out = _block(f(*a, **k))
+    return out, time.perf_counter() - t
+
+
+def _accuracy(sdf_map, shape, frames):
+    p, _ = sc.observed_surface(frames, stride=2)
+    phi = np.asarray(sdf_map.phi(p))
+    n = np.asarray(sdf_map.normals(p))
+    ang = np.degrees(np.arccos(np.clip(np.sum(n * shape.normal(p), -1), -1, 1)))
+    return float(np.median(np.abs(phi))), float(np.median(ang))
+
+
+def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: int | None) -> dict:
+    out: dict = {"preset": name, "network": dataclasses.asdict(cfg.network), "samples": dataclasses.asdict(cfg.samples),
+                 "points_per_step": cfg.samples.points_per_step}  # fmt: skip
+    scale = lambda n: 1.0 if cap is None or n <= cap else n / cap  # noqa: E731
+    capped = lambda n: n if cap is None else min(n, cap)  # noqa: E731
+    # Prior fit from one frame (first call compiles).
+    n_prior = cfg.prior_steps
+    pc = dataclasses.replace(cfg, prior_steps=capped(n_prior))
+    _, t_first = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)).params)
+    prior, t_run = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)))
+    out["prior_steps"] = n_prior
+    out["prior_compile_s"] = t_first - t_run
+    out["prior_fit_s"] = t_run * scale(n_prior)
+    out["prior_scaled"] = scale(n_prior) != 1.0
+    if not out["prior_scaled"]:
+        vis, _ = sc.observed_surface(frames[:1])
+        out["prior_visible_median_mm"] = 1e3 * float(np.median(np.abs(np.asarray(prior.phi(vis)))))
+    # Online stream: update per new frame.
+    oc = dataclasses.replace(cfg, steps_keyframe=capped(cfg.steps_keyframe), steps_frame=capped(cfg.steps_frame))
+    region = S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
+    om = S.OnlineMap(region, oc, jax.random.key(1))
+    times, kfs, missing = [], [], []
+    for f in frames:
+        info, t = _timed(om.update, f)
+        full = cfg.steps_keyframe if info.keyframe else cfg.steps_frame
+        times.append(t)
+        kfs.append(info.keyframe)
+        missing.append(full - info.steps)  # steps left out by --max-steps
+    # Seconds per training step, on the full window, after compilation.
+    n = 3 if quick else 10
+    n = min(n, cap) if cap else n
+    om.train(1)
+    _, t = _timed(om.train, n)
+    out["step_s"] = t / n
+    # Update times, with steps left out by --max-steps added at the measured step time.
+    times = np.asarray(times) + np.asarray(missing) * out["step_s"]
+    out["update_first_s"] = float(times[0])  # includes compilation
+    rest, kf = times[1:], np.asarray(kfs[1:])
+    out["update_mean_s"] = float(rest.mean())
+    out["update_max_s"] = float(rest.max())
+    out["update_frame_s"] = float(rest[~kf].mean()) if (~kf).any() else None
+    out["update_keyframe_s"] = float(rest[kf].mean()) if kf.any() else None
+    out["n_keyframes"] = int(sum(kfs))
+    out["update_scaled"] = bool(any(missing))
+    # Queries.
+    rng = np.random.default_rng(0)
+    mp = om.map
+    for npts in (1_000, 100_000):
+        x = jnp.asarray(np.asarray(shape.center) + rng.uniform(-0.1, 0.1, (npts, 3)), jnp.float32)
+        for label, fn in (("phi", S.sdf_values), ("phi_grad", S.sdf_values_and_grads)):
+            _, tc = _timed(fn, mp.network, mp.params, x)
+            reps = 20 if npts == 1_000 else (3 if quick else 10)
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                _block(fn(mp.network, mp.params, x))
+            tr = (time.perf_counter() - t0) / reps
+            out[f"query_{label}_{npts}_s"] = tr
+            out[f"query_{label}_{npts}_compile_s"] = tc - tr
+    if not out["update_scaled"]:
+        err, out["online_normal_deg"] = _accuracy(mp, shape, frames)
+        out["online_median_mm"] = 1e3 * err
+    return out
+
+
+def study(frames, shape, budget_s: float, target_mm: float, target_deg: float) -> list[dict]:
+    """Training time (stream + extra steps) until median |phi| <= target_mm and the median normal
+    error <= target_deg on the observed surface, per candidate design."""
+    cpu = S.cpu_preset()
+    isdf_samples = T.SampleConfig()
+    cands = {
+        "cpu preset (4x64, 3k pts)": cpu,
+        "4x128, 3k pts": dataclasses.replace(cpu, network=dataclasses.replace(cpu.network, width=128)),
+        "6x256 iSDF net, 3k pts": dataclasses.replace(cpu, network=S.isdf_network()),
+        "4x64, iSDF sampling (27k pts)": dataclasses.replace(cpu, samples=isdf_samples),
+    }
+    rows = []
+    region = S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
+    for name, cfg in cands.items():
+        om = S.OnlineMap(region, cfg, jax.random.key(1))
+        om.update(frames[0])  # compiles
+        om.train(1)
+        t_train, steps, err = 0.0, 0, float("inf")
+        t0 = time.perf_counter()
+        for f in frames[1:]:
+            om.update(f)
+        _block(om.map.params)
+        t_train += time.perf_counter() - t0
+        while True:
+            err, ang = _accuracy(om.map, shape, frames)
+            done = err * 1e3 <= target_mm and ang <= target_deg
+            if done or t_train > budget_s:
+                break
+            _, t = _timed(om.train, 25)
+            t_train, steps = t_train + t, steps + 25
+        rows.append({"design": name, "points_per_step": cfg.samples.points_per_step, "extra_steps": steps,
+                     "train_s": t_train, "median_mm": 1e3 * err, "normal_deg": ang,
+                     "reached": bool(done)})  # fmt: skip
+        print(f"  {name:32s} {rows[-1]['train_s']:8.1f} s  {rows[-1]['median_mm']:.2f} mm  {ang:.1f} deg  "
+              f"(+{steps} steps{'' if rows[-1]['reached'] else ', budget spent'})", flush=True)  # fmt: skip
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (timings noisier)")
+    ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("--presets", default="cpu,isdf", help="comma list of: cpu, isdf")
+    ap.add_argument("--max-steps", type=int, default=None, help="cap steps per training call, scale times up")
+    ap.add_argument("--study", action="store_true", help="also time candidate designs to equal accuracy")
+    ap.add_argument("--study-budget", type=float, default=300.0, help="seconds of training per candidate")
+    ap.add_argument("--study-target-mm", type=float, default=1.0, help="median |phi| target [mm]")
+    ap.add_argument("--study-target-deg", type=float, default=8.0, help="median normal error target [deg]")
+    args = ap.parse_args(argv)
+    presets = {"cpu": S.cpu_preset, "isdf": S.isdf_preset}
+    names = [p.strip() for p in args.presets.split(",") if p.strip()]
+    for p in names:
+        if p not in presets:
+            ap.error(f"--presets: unknown preset {p!r} (choose from {sorted(presets)})")
+    if args.max_steps is not None and args.max_steps < 1:
+        ap.error("--max-steps must be >= 1")
+    dev = jax.devices()[0]
+    env = {"backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)), "jax": jax.__version__,
+           "platform": platform.platform(), "cpu_count": __import__("os").cpu_count()}  # fmt: skip
+    print(f"backend {env['backend']} ({env['device']}), jax {env['jax']}")
+    shape = sc.Sphere()
+    frames = sc.views(shape, 10, 80, 60)
+    results = []
+    for p in names:
+        cap = args.max_steps
+        r = bench_preset(p, presets[p](), frames, shape, args.quick, cap)
+        results.append(r)
+    hdr = (f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
+           f"{'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
+    print(hdr)
+    for r in results:
+        mm = r.get("online_median_mm")
+        print(f"{r['preset']:7s} {r['points_per_step']:8d} {r['step_s'] * 1e3:7.1f}ms {r['prior_fit_s']:9.2f}s"
+              f"{'*' if r['prior_scaled'] else ' '}{r['prior_compile_s']:8.1f}s {r['update_mean_s']:7.3f}s"
+              f"{'*' if r['update_scaled'] else ' '}{r['update_max_s']:6.2f}s "
+              f"{r['query_phi_1000_s'] * 1e3:6.2f}ms {r['query_phi_100000_s'] * 1e3:7.1f}ms "
+              f"{r['query_phi_grad_1000_s'] * 1e3:6.2f}ms {r['query_phi_grad_100000_s'] * 1e3:7.1f}ms "
+              f"{'' if mm is None else f'{mm:8.2f}'}")  # fmt: skip
+    if any(r["prior_scaled"] or r["update_scaled"] for r in results):
+        print(f"* scaled from --max-steps {args.max_steps} to the preset's step counts")
+    out = {"benchmark": "sdf", "env": env, "quick": args.quick, "max_steps": args.max_steps, "results": results}
+    if args.study:
+        print(f"study: training time to median |phi| <= {args.study_target_mm} mm and normals <= "
+              f"{args.study_target_deg} deg on the observed sphere surface (10 frames)")  # fmt: skip
+        out["study"] = study(frames, shape, args.study_budget, args.study_target_mm, args.study_target_deg)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2, default=float))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
