@@ -75,9 +75,12 @@ def test_prior_visible_surface_and_closed_mesh(prior):
     assert phi_c < -0.01 and phi_out > 0.0
     mesh = mp.mesh(voxel_size=0.004)
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
-    # Outside the region phi is at least the distance to the region box (free space).
+    # Outside the region phi is at least the distance to the region box (free space), and straight
+    # out from the sphere it continues the distance: a camera 0.3 m from the surface reads ~0.3 m.
     far = np.asarray(mp.region.hi) + np.array([0.05, 0.0, 0.0])
     assert float(mp.phi(far[None])[0]) >= 0.05 - 1e-6
+    cam = c - (shape.radius + 0.3) * view
+    assert abs(float(mp.phi(cam[None])[0]) - 0.3) < 0.01
 
 
 def test_voxelization_matches_mesh(prior):
@@ -130,10 +133,18 @@ def test_input_gradients_match_finite_differences(x64):
     fd = np.stack([(np.asarray(S.sdf_values(cfg, params, jnp.asarray(x + h * e)))
                     - np.asarray(S.sdf_values(cfg, params, jnp.asarray(x - h * e)))) / (2 * h) for e in np.eye(3)], -1)  # fmt: skip
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-6, atol=1e-8)
-    # Also outside the region, where the box term takes over (gradient = unit box normal).
-    xo = np.array([[0.75, 0.01, 0.12], [0.5, -0.3, 0.1]])
-    _, go = S.sdf_values_and_grads(cfg, params, jnp.asarray(xo))
-    np.testing.assert_allclose(np.asarray(go), [[1, 0, 0], [0, -1, 0]], atol=1e-12)
+    # Also outside the region (phi = box distance + network at the nearest box point), where the
+    # network's part is clipped to >= 0: points chosen where it is positive and where it is clipped.
+    xo = np.array([[0.75, 0.01, 0.12], [0.5, -0.3, 0.1], [0.7, 0.2, 0.3]])
+    phi_o, go = S.sdf_values_and_grads(cfg, params, jnp.asarray(xo))
+    fd = np.stack([(np.asarray(S.sdf_values(cfg, params, jnp.asarray(xo + h * e)))
+                    - np.asarray(S.sdf_values(cfg, params, jnp.asarray(xo - h * e)))) / (2 * h) for e in np.eye(3)], -1)  # fmt: skip
+    np.testing.assert_allclose(np.asarray(go), fd, rtol=1e-6, atol=1e-8)
+    # On the box surface the inside and outside formulas agree (continuity).
+    xb = np.array([[0.6, 0.02, 0.13]])  # on the face x = center + 0.1
+    eps = np.array([[1e-9, 0, 0]])
+    a, b = (float(S.sdf_values(cfg, params, jnp.asarray(xb + s * eps))[0]) for s in (-1, 1))
+    assert abs(a - b) < 1e-8
 
 
 def test_normals_are_safe_where_gradient_vanishes(x64):

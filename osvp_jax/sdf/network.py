@@ -1,6 +1,7 @@
 """The SDF network: iSDF's design in Flax (ref. [20] of the paper, used in Sections IV-B and IV-D).
 
-phi(x) = max(s * MLP(gamma(x_local)), d_region(x)), x_local = (x - center) * input_scale:
+phi(x) = max(s * MLP(gamma(x_local)), d_region(x)) inside the object region (outside: see `sdf`),
+x_local = (x - center) * input_scale:
 
 * gamma: positional embedding; x_local is projected onto 21 fixed directions (one of each antipodal
   pair of a once-subdivided icosahedron), and sin(2^k * proj) for k = 0..max_freq_log2 is
@@ -9,7 +10,7 @@ phi(x) = max(s * MLP(gamma(x_local)), d_region(x)), x_local = (x - center) * inp
   again after the first half (iSDF's skip connection), one scalar out scaled by s (0.14 in iSDF).
 * d_region: the signed distance of the object region, a box (center, half extents). Taking the max
   intersects the learned shape with the region: outside it phi is positive (free space) and grows
-  like the distance to the region, so meshes over a grid that covers the region are closed.
+  with the distance to the region, so meshes over a grid that covers the region are closed.
 
 The network's weights, the region centre and its half extents are arrays in `SDFParams`; the
 architecture is the static, hashable `NetworkConfig`.
@@ -147,13 +148,20 @@ def network_sdf(config: NetworkConfig, params: SDFParams, p_world: jax.Array) ->
 
 
 def sdf(config: NetworkConfig, params: SDFParams, p_world: jax.Array) -> jax.Array:
-    """phi(x) = max(network SDF, region box SDF) at points (..., 3) in the world frame [m].
+    """phi at points (..., 3) in the world frame [m]: the phi of Eqs. (3)-(5) of the paper.
 
-    This is the phi of Eqs. (3)-(5) of the paper: negative inside the object, positive outside.
-    Pure and jit/vmap/grad-friendly; `config` is static, `params` traced.
+    Inside the region box, phi = max(f(x), d_box(x)), f the network SDF; outside it,
+    phi = d_box(x) + max(f(y), 0) with y the nearest point of the box (triangle inequality: an upper
+    bound on the distance when f is right at y, exact for points straight out from a face). phi is
+    continuous across the box, > 0 outside it, and costs one network evaluation per point.
+    Negative inside the object. Pure and jit/vmap/grad-friendly; `config` static, `params` traced.
     """
-    d_region = box_sdf(p_world - params.center, params.half_extent)
-    return jnp.maximum(network_sdf(config, params, p_world), d_region)
+    q = p_world - params.center
+    d_box = box_sdf(q, params.half_extent)
+    outside = d_box > 0
+    y = params.center + jnp.clip(q, -params.half_extent, params.half_extent)
+    f = network_sdf(config, params, jnp.where(outside[..., None], y, p_world))
+    return jnp.where(outside, d_box + jnp.maximum(f, 0.0), jnp.maximum(f, d_box))
 
 
 @functools.partial(jax.jit, static_argnums=0)
