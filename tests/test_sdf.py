@@ -201,6 +201,8 @@ def test_bad_frames_are_rejected_or_skipped():
         warnings.simplefilter("error")
         assert om.update(dataclasses.replace(good[2], depth=d)).used
     assert om.map.params_finite()
+    with pytest.raises(ValueError, match=r"p_world must have shape \(\.\.\., 3\)"):
+        om.map.phi(np.zeros((4, 2)))
     with pytest.raises(TypeError, match="Region"):
         S.OnlineMap((0, 0, 0), CFG)
     with pytest.raises(S.BadFrameError, match="Frame"):

@@ -279,17 +279,23 @@ class SDFMap:
     params: SDFParams
     region: Region
 
+    def _points(self, p_world) -> jax.Array:
+        p = jnp.asarray(p_world, self.params.center.dtype)
+        if p.ndim == 0 or p.shape[-1] != 3:
+            raise ValueError(f"p_world must have shape (..., 3) [m], got {tuple(p.shape)}")
+        return p
+
     def phi(self, p_world) -> jax.Array:
         """phi at points (..., 3) [m] (jitted, batched)."""
-        return query.sdf_values(self.network, self.params, jnp.asarray(p_world, self.params.center.dtype))
+        return query.sdf_values(self.network, self.params, self._points(p_world))
 
     def phi_and_grad(self, p_world):
         """phi (...,) and grad phi (..., 3) by autodiff."""
-        return query.sdf_values_and_grads(self.network, self.params, jnp.asarray(p_world, self.params.center.dtype))
+        return query.sdf_values_and_grads(self.network, self.params, self._points(p_world))
 
     def normals(self, p_world) -> jax.Array:
         """Unit normals grad phi / ||grad phi|| (Eq. (4)); zero where the gradient vanishes."""
-        return query.sdf_normals(self.network, self.params, jnp.asarray(p_world, self.params.center.dtype))
+        return query.sdf_normals(self.network, self.params, self._points(p_world))
 
     def as_function(self) -> jax.tree_util.Partial:
         """The pure, jit-able sdf_fn(p_world (N, 3)) -> (N,); pass it into jitted code as an argument."""
