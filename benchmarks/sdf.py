@@ -102,14 +102,17 @@ def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: i
     for npts in (1_000, 100_000):
         x = jnp.asarray(np.asarray(shape.center) + rng.uniform(-0.1, 0.1, (npts, 3)), jnp.float32)
         for label, fn in (("phi", S.sdf_values), ("phi_grad", S.sdf_values_and_grads)):
-            _, tc = _timed(fn, mp.network, mp.params, x)
+            t0 = time.perf_counter()
+            fn.lower(mp.network, mp.params, x).compile()
+            tc = time.perf_counter() - t0
+            _block(fn(mp.network, mp.params, x))  # warm the call path
             reps = 20 if npts == 1_000 else (3 if quick else 10)
             t0 = time.perf_counter()
             for _ in range(reps):
                 _block(fn(mp.network, mp.params, x))
             tr = (time.perf_counter() - t0) / reps
             out[f"query_{label}_{npts}_s"] = tr
-            out[f"query_{label}_{npts}_compile_s"] = tc - tr
+            out[f"query_{label}_{npts}_compile_s"] = tc
     if not out["update_scaled"]:
         err, out["online_normal_deg"] = _accuracy(mp, shape, frames)
         out["online_median_mm"] = 1e3 * err

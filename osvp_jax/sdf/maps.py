@@ -135,7 +135,7 @@ def cpu_preset() -> MapConfig:
         steps_frame=6,
         prior_steps=250,
         prior_rays=128,
-        learning_rate=2e-3,
+        learning_rate=1e-3,
         weight_decay=1e-4,
         truncation=0.03,
         trunc_weight=30.0,
