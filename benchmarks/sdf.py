@@ -9,7 +9,8 @@ caps every training call at N steps (for the iSDF preset on a CPU, where one ste
 prior fit is scaled by (steps / N), an update gets its left-out steps added at the measured step time;
 such numbers are marked "scaled". `--study` trains candidate
 designs on the same stream until the median |phi| on the observed surface and the median normal
-error reach a target and reports the training time to get there (speed at equal accuracy). Runs unchanged on a GPU.
+error reach a target and reports the training time to get there (speed at equal accuracy).
+Runs unchanged on a GPU (the JSON records the backend and device).
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from osvp_jax import sdf as S  # noqa: E402
-from osvp_jax.sdf import maps as M  # noqa: E402
 from osvp_jax.sdf import training as T  # noqa: E402
 from tests import sdf_scenes as sc  # noqa: E402  (analytic sphere/box renderer)
 

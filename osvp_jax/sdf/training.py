@@ -25,7 +25,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, sdf
