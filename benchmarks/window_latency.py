@@ -25,10 +25,14 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from pathlib import Path
 
-import flax.linen as nn
+# benchmarks/kinematics.py shares its name with the `kinematics` package: keep this folder off the path.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+import flax.linen as nn  # noqa: E402
 import jax
 import jax.numpy as jnp
 import numpy as np
