@@ -36,6 +36,10 @@ class Sphere:
         t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
         return np.where((disc >= 0) & (t > 0), t, np.inf)
 
+    def edge_distance(self, p):
+        """Distance to the nearest edge (a sphere has none) [m]."""
+        return np.full(len(p), np.inf)
+
     def surface_samples(self, n, rng):
         v = rng.normal(size=(n, 3))
         v /= np.linalg.norm(v, axis=-1, keepdims=True)
@@ -58,6 +62,11 @@ class Box:
         n = np.zeros_like(p)
         n[np.arange(len(p)), axis] = np.sign(q[np.arange(len(p)), axis])
         return n
+
+    def edge_distance(self, p):
+        """For points on the box surface: distance to the nearest edge of their face [m]."""
+        r = np.asarray(self.half) - np.abs(p - np.asarray(self.center))
+        return np.sort(r, axis=-1)[:, 1]  # smallest is ~0 (the face's own axis)
 
     def ray_hit(self, o, d):
         lo = np.asarray(self.center) - np.asarray(self.half)

@@ -50,6 +50,9 @@ def test_online_map_accuracy(online):
     assert np.median(np.abs(phi)) <= 3e-3, f"median |phi| on the surface {np.median(np.abs(phi)) * 1e3:.2f} mm"
     n_true = shape.normal(p)
     angle = np.degrees(np.arccos(np.clip(np.sum(np.asarray(om.map.normals(p)) * n_true, -1), -1, 1)))
+    # The true normal jumps at the box's edges, which a smooth field cannot follow: compare at
+    # least 4 mm from an edge.
+    angle = angle[shape.edge_distance(p) > 4e-3]
     assert np.median(angle) <= 10.0, f"median normal error {np.median(angle):.1f} deg"
     # Within 5 cm of the observed surface (1 cm inside to 5 cm outside): ||grad phi|| ~ 1.
     rng = np.random.default_rng(0)
