@@ -140,16 +140,18 @@ def bench_one(robot, sdf_name, sdf, variant, batch, n_rep):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="what a 2-core CPU does in about a minute")
+    ap.add_argument("--quick", action="store_true", help="batch 1, exact and bounded: about a minute on a 2-core CPU")
     ap.add_argument("--json", type=Path, help="write the records (a JSON list) here")
     ap.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64,1024)")
     ap.add_argument("--sdf", default="analytic,neural", help="comma-separated: analytic, neural")
     ap.add_argument(
-        "--variants", default="exact,bounded,bounded-fixed-normal", help="comma-separated: exact, bounded, bounded-fixed-normal"
+        "--variants", default=None,
+        help="comma-separated: exact, bounded, bounded-fixed-normal (default all; --quick: exact, bounded)",
     )
     args = ap.parse_args(argv)
     robot = kinematics.load_panda()
-    batches = [int(b) for b in (args.batches or ("1,64" if args.quick else "1,64,1024")).split(",")]
+    batches = [int(b) for b in (args.batches or ("1" if args.quick else "1,64,1024")).split(",")]
+    variants = (args.variants or ("exact,bounded" if args.quick else "exact,bounded,bounded-fixed-normal")).split(",")
     sdfs = {
         "analytic": analytic_sdf.sphere(OBJECT_CENTER.astype(np.float32), OBJECT_RADIUS),
         "neural": neural_sdf(),
@@ -158,7 +160,7 @@ def main(argv=None):
     print(f"backend {jax.default_backend()}, device {device_name()}; paper: {PAPER_S_PER_WINDOW_STEP * 1e3:.0f} ms per window step")
     print(f"{'sdf':9s} {'variant':20s} {'batch':>6s} {'median ms':>10s} {'p90 ms':>9s} {'compile s':>10s} {'wp-upd/s':>11s} {'x paper':>8s}")
     for sdf_name in args.sdf.split(","):
-        for variant in args.variants.split(","):
+        for variant in variants:
             for batch in batches:
                 cost = batch * (20 if sdf_name == "analytic" else 400)
                 n_rep = max(3, min(200, (2000 if args.quick else 20000) // cost))
