@@ -132,6 +132,12 @@ def test_bounded_collision_equals_exact_when_the_bound_ball_is_the_object(x64, p
     )(win, sdf, robot, params)
     np.testing.assert_allclose(values[1:], values[0], rtol=1e-10)
     assert float(values[0]) > 1e-6
+    # the one-pass window kinematics agree with kinematics' own camera pose and sphere centres
+    kin = jax.jit(E.kinematics_of)(win.inner, sdf, robot)
+    T = robot.camera_pose(win.inner)
+    np.testing.assert_allclose(kin.p_cam, T[:, :3, 3], atol=1e-12)
+    np.testing.assert_allclose(kin.z_cam, T[:, :3, 2], atol=1e-12)
+    np.testing.assert_allclose(kin.centers, robot.sphere_centers(win.inner), atol=1e-12)
 
 
 # ---- the optimizer -------------------------------------------------------------------------------------
