@@ -3,7 +3,6 @@ finite differences and the visibility constraints on an analytic sphere."""
 
 from __future__ import annotations
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

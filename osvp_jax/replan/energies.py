@@ -27,7 +27,6 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.tree_util import Partial
 
 from kinematics import fk
 from kinematics.model import Robot
@@ -349,7 +348,8 @@ def total_energy(window: Window, ctx: Context):
 
 
 __all__ = [
-    "Context", "EnergyConfig", "N_NEIGHBOURS", "WindowKinematics", "kinematics_of", "prepare", "ReplanParams", "TERMS", "Term", "Weights", "Window",
+    "Context", "EnergyConfig", "N_NEIGHBOURS", "ReplanParams", "TERMS", "Term", "Weights", "Window",
+    "WindowKinematics", "kinematics_of", "prepare",
     "camera_errors", "camera_frames", "collision", "coverage", "curvature", "distance", "joint_limits",
     "named_energy", "orientation", "safe_normalize", "sdf_value_and_grad", "table", "tension", "total_energy",
 ]

@@ -212,7 +212,9 @@ def _check_path(q_path, robot: Robot, config: ReplanConfig) -> np.ndarray:
     if out.any():
         where = tuple(int(i) for i in np.argwhere(out)[0])
         j = where[-1]
-        raise ValueError(f"q_path{list(where)} = {q[where]:.4f} rad is outside joint {j}'s limits [{lo[j]:.4f}, {hi[j]:.4f}]")
+        raise ValueError(
+            f"q_path{list(where)} = {q[where]:.4f} rad is outside joint {j}'s limits [{lo[j]:.4f}, {hi[j]:.4f}]"
+        )
     return np.clip(q, lo, hi)
 
 
@@ -311,7 +313,8 @@ def make_replanner(config: ReplanConfig = ReplanConfig(), optimizer: optax.Gradi
         """`run` on B paths at once."""
         return _checked_run(run_batched_jit, state, sdf, robot, params, n_steps)
 
-    step.jitted, step_batched.jitted, run.jitted, run_batched.jitted = step_jit, step_batched_jit, run_jit, run_batched_jit
+    step.jitted, step_batched.jitted = step_jit, step_batched_jit  # exposed for compile-count checks
+    run.jitted, run_batched.jitted = run_jit, run_batched_jit
 
     def errors(q_path, sdf, robot, d_star=0.25):
         return path_errors_jit(jnp.asarray(q_path, robot.lower.dtype), as_sdf(sdf), robot, d_star)
