@@ -175,12 +175,10 @@ def sdf_value_and_grad(sdf, x: jax.Array) -> tuple[jax.Array, jax.Array]:
 def kinematics_of(q: jax.Array, sdf, robot: Robot) -> WindowKinematics:
     """One forward-kinematics pass over waypoints q (w, n): every link's frame once, from which the
     camera (Eq. 1, 2) and the collision sphere centres follow, plus phi and grad phi at the cameras."""
-    Rs, ps = jax.vmap(fk.link_transforms, (None, 0))(robot, q)  # (w, L, 3, 3), (w, L, 3)
-    R_link, p_link = Rs[:, robot.camera_link], ps[:, robot.camera_link]
-    z_cam = R_link @ robot.R_link_cam[:, 2]
-    p_cam = R_link @ robot.p_link_cam + p_link
-    idx = np.asarray(robot.sphere_link, dtype=np.int32)
-    centers = jnp.einsum("wsij,sj->wsi", Rs[:, idx], robot.sphere_center_link) + ps[:, idx]
+    # Both walk the same chain: under jit, XLA's common-subexpression elimination makes it one pass.
+    R_cam, p_cam = jax.vmap(fk.camera_transform, (None, 0))(robot, q)
+    z_cam = R_cam[..., 2]
+    centers = jax.vmap(fk.sphere_centers, (None, 0))(robot, q)
     phi, grad = sdf_value_and_grad(sdf, p_cam)
     return WindowKinematics(p_cam, z_cam, phi, grad, centers)
 
