@@ -1,0 +1,152 @@
+"""The global view planner of Sec. IV-C: view space -> visibility -> exact set cover -> Held-Karp order.
+
+`plan_views(prior, robot, q_start)` returns the ordered views V* (first the current camera view,
+forced into the cover) with their joint solutions, the coverage, the stage timings and, whenever the
+input forced a fallback (empty prior, no reachable candidate, a cover time-out), a flag and the
+reason. Joining the views by interpolated poses and IK is the next stage, `osvp_jax.path`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from kinematics.model import Robot
+from osvp_jax.planner import ik
+from osvp_jax.planner.ordering import EXACT_MAX, shortest_open_path, sphere_avoiding_distances
+from osvp_jax.planner.prior import Prior
+from osvp_jax.planner.setcover import CoverResult, set_cover
+from osvp_jax.planner.viewspace import SOURCE_INITIAL, SOURCE_SPHERE, Candidates, ViewSpaceConfig
+from osvp_jax.planner.viewspace import reachable_candidates
+from osvp_jax.planner.visibility import VisibilityConfig, visibility_matrix
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerConfig:
+    """Settings of the whole global planner (static)."""
+
+    view_space: ViewSpaceConfig = ViewSpaceConfig()
+    visibility: VisibilityConfig = VisibilityConfig()
+    coverage_k: int = 1  # k-fold coverage
+    cover_time_limit: float = 10.0  # [s] HiGHS limit; the incumbent is returned after it
+    exact_max: int = EXACT_MAX  # Held-Karp up to this many views, the 2-opt/Or-opt heuristic above
+    obstacle_radius: float | None = None  # [m] sphere the edge costs avoid; None: the prior's radius
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ViewPlan:
+    """The ordered views V* and how they were found.
+
+    T_world_cam (K, 4, 4) and q (K, 7) in visiting order, the first being the current view; coverage
+    = covered / coverable surface points; fallback True (with the reasons in messages) when the result
+    is not the exact optimum of the problem as posed.
+    """
+
+    T_world_cam: np.ndarray
+    q: np.ndarray
+    candidate_index: np.ndarray  # (K,) rows of `visibility`
+    candidates: Candidates
+    visibility: sp.csr_matrix  # (M candidates, N points)
+    cover: CoverResult | None
+    order_cost: float  # [m] of the edge costs along the order
+    order_exact: bool
+    coverage: float
+    n_uncoverable: int
+    center: np.ndarray
+    fallback: bool
+    messages: tuple[str, ...]
+    timings: dict  # stage -> seconds
+
+    @property
+    def n_views(self) -> int:
+        return len(self.T_world_cam)
+
+
+def _with_initial(robot: Robot, q_start: np.ndarray, cands: Candidates) -> Candidates:
+    T0 = np.asarray(robot.camera_pose(q_start), np.float64)[None]
+    return Candidates(
+        T_world_cam=np.concatenate([T0, cands.T_world_cam]),
+        q=np.concatenate([np.asarray(q_start, np.float64)[None], cands.q]),
+        source=np.concatenate([[SOURCE_INITIAL], cands.source]),
+        n_generated=cands.n_generated,
+    )
+
+
+def plan_views(
+    prior: Prior, robot: Robot, q_start, config: PlannerConfig = PlannerConfig(), weights: ik.IKWeights | None = None
+) -> ViewPlan:
+    """Plan V* for the prior M_p, starting at the robot configuration q_start (7,) [rad]."""
+    q_start = np.asarray(q_start, np.float64)
+    if q_start.shape != (robot.n_dof,) or not np.isfinite(q_start).all():
+        raise ValueError(f"q_start must be a finite ({robot.n_dof},) configuration [rad], got {q_start!r}")
+    if not bool(robot.within_limits(q_start, 1e-6)):
+        raise ValueError(f"q_start {q_start.round(4).tolist()} is outside the joint limits")
+    timings, messages, fallback = {}, [], False
+    vs = config.view_space
+    if prior.is_empty:
+        messages.append("empty prior (no surface points or no mesh faces): fallback to the sphere views "
+                        "around its centre, nothing to cover")
+        fallback = True
+        vs = dataclasses.replace(vs, n_surface_views=0, n_sphere_views=max(vs.n_sphere_views, 16))
+
+    t0 = time.perf_counter()
+    cands = _with_initial(robot, q_start, reachable_candidates(robot, prior, vs, weights))
+    timings["view_space"] = time.perf_counter() - t0
+    n_reach = len(cands) - 1
+    if n_reach == 0:
+        messages.append(f"none of the {cands.n_generated} candidate views is reachable (IK within the limits "
+                        "and collision-free); fallback: the current view only")
+        fallback = True
+
+    t0 = time.perf_counter()
+    A = visibility_matrix(cands.T_world_cam, prior, config.visibility)
+    timings["visibility"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    cover = None
+    if prior.is_empty:
+        selected = np.flatnonzero((cands.source == SOURCE_SPHERE) | (cands.source == SOURCE_INITIAL))
+    else:
+        cover = set_cover(A, k=config.coverage_k, forced=(0,), time_limit=config.cover_time_limit)
+        selected = cover.selected
+        if cover.status != "optimal":
+            fallback = fallback or cover.status in ("time_limit", "greedy")
+        if cover.message != "optimal cover":
+            messages.append(f"set cover ({cover.status}): {cover.message}")
+    timings["set_cover"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    selected = np.concatenate([[0], np.setdiff1d(selected, [0])]).astype(int)
+    radius = config.obstacle_radius if config.obstacle_radius is not None else prior.radius
+    D = sphere_avoiding_distances(cands.T_world_cam[selected, :3, 3], prior.center, radius)
+    order, cost, exact = shortest_open_path(D, 0, config.exact_max)
+    if not exact:
+        messages.append(f"{len(selected)} views > exact_max={config.exact_max}: order by 2-opt/Or-opt heuristic")
+    timings["order"] = time.perf_counter() - t0
+
+    idx = selected[order]
+    hits = np.asarray(A[idx].sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
+    coverable = np.asarray(A.sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
+    coverage = float(hits.sum() / coverable.sum()) if coverable.any() else 0.0
+    return ViewPlan(
+        T_world_cam=cands.T_world_cam[idx],
+        q=cands.q[idx],
+        candidate_index=idx,
+        candidates=cands,
+        visibility=A,
+        cover=cover,
+        order_cost=float(cost),
+        order_exact=bool(exact),
+        coverage=coverage,
+        n_uncoverable=int((~coverable).sum()),
+        center=prior.center,
+        fallback=fallback,
+        messages=tuple(messages),
+        timings=timings,
+    )
+
+
+__all__ = ["PlannerConfig", "ViewPlan", "plan_views"]

@@ -1,0 +1,181 @@
+"""Candidate view space and its reachability filter (Sec. IV-C of the paper).
+
+Candidates sit at the standoff d* from M_p's surface along its outward normals (camera +z toward the
+surface), plus optional views on a (hemi)sphere around M_p's centre looking at it. A candidate is
+kept only if the Panda reaches it: IK (the roll about the optical axis left free) within the joint
+limits, and no collision sphere of the robot inside M_p (by its oriented-point signed distance) or
+below the table (link0's spheres, which bulge below the base plane, excepted).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+
+from kinematics.model import Robot
+from osvp_jax.planner import ik
+from osvp_jax.planner.prior import Prior, signed_distance
+
+SOURCE_SURFACE, SOURCE_SPHERE, SOURCE_INITIAL = 0, 1, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewSpaceConfig:
+    """Candidate generation and reachability settings (static)."""
+
+    standoff: float = 0.25  # d* [m], shared with the replanner and the metrics
+    n_surface_views: int = 96  # normal-offset candidates (farthest-point subsample of P_surf)
+    n_sphere_views: int = 48  # (hemi)sphere candidates around the centre; 0 for none
+    hemisphere: bool = True  # sphere candidates only above the centre
+    sphere_radius: float | None = None  # [m]; None: standoff + the prior's radius
+    table_height: float = 0.0  # [m]
+    min_camera_height: float = 0.05  # camera at least this far above the table [m]
+    collision_margin: float = 0.01  # clearance of every robot sphere [m]
+    n_seeds: int = 8  # IK seeds per candidate (home + random)
+    ik: ik.IKConfig = ik.IKConfig(n_iters=40, free_roll=True)
+    seed: int = 0
+
+    def __post_init__(self):
+        if not self.standoff > 0:
+            raise ValueError(f"ViewSpaceConfig.standoff must be > 0 m, got {self.standoff}")
+        if self.n_surface_views < 0 or self.n_sphere_views < 0:
+            raise ValueError("ViewSpaceConfig.n_surface_views and n_sphere_views must be >= 0")
+        if self.n_seeds < 1:
+            raise ValueError(f"ViewSpaceConfig.n_seeds must be >= 1, got {self.n_seeds}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Candidates:
+    """Reachable candidate views: achieved camera poses T_world_cam (M, 4, 4), joint solutions q (M, 7),
+    source (M,) (0 surface-normal, 1 sphere, 2 initial view); n_generated before the filter."""
+
+    T_world_cam: np.ndarray
+    q: np.ndarray
+    source: np.ndarray
+    n_generated: int
+
+    def __len__(self) -> int:
+        return len(self.T_world_cam)
+
+
+def look_at_rotation(p_world: np.ndarray, target_world: np.ndarray, y_hint=(-1.0, 0.0, 0.0)) -> np.ndarray:
+    """R_world_cam (..., 3, 3) with +z from p toward target and +y the hint projected orthogonally
+    (world z when the hint is parallel to the axis); x = y x z (right-handed)."""
+    z = np.asarray(target_world, np.float64) - np.asarray(p_world, np.float64)
+    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
+    hint = np.broadcast_to(np.asarray(y_hint, np.float64), z.shape)
+    y = hint - np.sum(hint * z, -1, keepdims=True) * z
+    bad = np.linalg.norm(y, axis=-1, keepdims=True) < 1e-6
+    alt = np.broadcast_to(np.array([0.0, 0.0, 1.0]), z.shape)
+    alt = alt - np.sum(alt * z, -1, keepdims=True) * z
+    y = np.where(bad, alt, y)
+    y = y / np.linalg.norm(y, axis=-1, keepdims=True)
+    x = np.cross(y, z)
+    return np.stack([x, y, z], axis=-1)
+
+
+def farthest_point_indices(points: np.ndarray, k: int) -> np.ndarray:
+    """k indices of points (N, 3) by farthest-point sampling from the first point."""
+    n = len(points)
+    k = min(k, n)
+    if k == 0:
+        return np.zeros(0, int)
+    idx = np.zeros(k, int)
+    d = np.linalg.norm(points - points[0], axis=1)
+    for i in range(1, k):
+        idx[i] = int(np.argmax(d))
+        d = np.minimum(d, np.linalg.norm(points - points[idx[i]], axis=1))
+    return idx
+
+
+def fibonacci_directions(n: int, hemisphere: bool) -> np.ndarray:
+    """n near-uniform unit directions (n, 3) on the sphere, or on its z >= 0 half."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - i / n if hemisphere else 1.0 - 2.0 * i / n
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    s = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
+    return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=1)
+
+
+def generate_candidates(prior: Prior, config: ViewSpaceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unfiltered candidates: positions p_world (M, 3), rotations R_world_cam (M, 3, 3), source (M,).
+    Candidates whose camera would be below table_height + min_camera_height are dropped."""
+    ps, zs, src = [], [], []
+    if prior.n_points and config.n_surface_views:
+        idx = farthest_point_indices(prior.surface_points, config.n_surface_views)
+        n = prior.surface_normals[idx]
+        ps.append(prior.surface_points[idx] + config.standoff * n)
+        zs.append(-n)
+        src.append(np.full(len(idx), SOURCE_SURFACE))
+    if config.n_sphere_views:
+        radius = config.sphere_radius if config.sphere_radius is not None else config.standoff + prior.radius
+        u = fibonacci_directions(config.n_sphere_views, config.hemisphere)
+        ps.append(prior.center + radius * u)
+        zs.append(-u)
+        src.append(np.full(len(u), SOURCE_SPHERE))
+    if not ps:
+        return np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0, int)
+    p, z, s = np.concatenate(ps), np.concatenate(zs), np.concatenate(src)
+    keep = p[:, 2] >= config.table_height + config.min_camera_height
+    p, z, s = p[keep], z[keep], s[keep]
+    return p, look_at_rotation(p, p + z), s
+
+
+def robot_collision_free(
+    robot: Robot, q: np.ndarray, prior: Prior, config: ViewSpaceConfig, tree: cKDTree | None = None
+) -> np.ndarray:
+    """True where no collision sphere at q (..., 7) is within collision_margin of M_p or below the table
+    (link0's spheres excepted); shape q.shape[:-1]."""
+    centers = np.asarray(robot.sphere_centers(q), np.float64)  # (..., S, 3)
+    radii = np.asarray(robot.sphere_radii, np.float64)
+    not_base = np.asarray(robot.sphere_link) != robot.link_index("link0")
+    table_ok = np.all((centers[..., 2] - radii >= config.table_height + config.collision_margin) | ~not_base, -1)
+    sd = signed_distance(prior, centers, tree)
+    object_ok = np.all(sd >= radii + config.collision_margin, axis=-1)
+    return table_ok & object_ok
+
+
+def reachable_candidates(
+    robot: Robot, prior: Prior, config: ViewSpaceConfig, weights: ik.IKWeights | None = None
+) -> Candidates:
+    """Generate the candidates and keep the reachable ones, each with its IK solution (nearest to
+    home among the collision-free converged seeds) and its achieved pose (FK of that solution)."""
+    weights = weights if weights is not None else ik.IKWeights()
+    p, R, src = generate_candidates(prior, config)
+    n_gen = len(p)
+    if n_gen == 0:
+        return Candidates(np.zeros((0, 4, 4)), np.zeros((0, robot.n_dof)), np.zeros(0, int), 0)
+    dtype = robot.lower.dtype
+    seeds = ik.random_seeds(robot, jax.random.key(config.seed), config.n_seeds)
+    res = ik.solve_seeds(
+        robot,
+        jnp.asarray(p, dtype),
+        jnp.asarray(R, dtype),
+        seeds,
+        jnp.zeros((n_gen, robot.n_dof), dtype),
+        weights,
+        config.ik,
+    )
+    q_all = np.asarray(res.q)
+    tree = cKDTree(prior.surface_points) if prior.n_points else None
+    free = robot_collision_free(robot, q_all, prior, config, tree)
+    best, found = ik.pick_best(res, usable=free, q_ref=np.asarray(robot.home))
+    q = q_all[np.arange(n_gen), best][found]
+    T = np.asarray(robot.camera_pose(q), np.float64) if len(q) else np.zeros((0, 4, 4))
+    return Candidates(T_world_cam=T, q=q, source=src[found], n_generated=n_gen)
+
+
+__all__ = [
+    "Candidates",
+    "ViewSpaceConfig",
+    "farthest_point_indices",
+    "fibonacci_directions",
+    "generate_candidates",
+    "look_at_rotation",
+    "reachable_candidates",
+    "robot_collision_free",
+]
