@@ -151,15 +151,18 @@ def reachable_candidates(
         return Candidates(np.zeros((0, 4, 4)), np.zeros((0, robot.n_dof)), np.zeros(0, int), 0)
     dtype = robot.lower.dtype
     seeds = ik.random_seeds(robot, jax.random.key(config.seed), config.n_seeds)
+    n_pad = -(-n_gen // 32) * 32  # pad to a multiple of 32 so that candidate counts share compilations
+    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], n_pad - n_gen, axis=0)])
     res = ik.solve_seeds(
         robot,
-        jnp.asarray(p, dtype),
-        jnp.asarray(R, dtype),
+        jnp.asarray(pad(p), dtype),
+        jnp.asarray(pad(R), dtype),
         seeds,
-        jnp.zeros((n_gen, robot.n_dof), dtype),
+        jnp.zeros((n_pad, robot.n_dof), dtype),
         weights,
         config.ik,
     )
+    res = jax.tree.map(lambda x: x[:n_gen], res)
     q_all = np.asarray(res.q)
     tree = cKDTree(prior.surface_points) if prior.n_points else None
     free = robot_collision_free(robot, q_all, prior, config, tree)

@@ -1,0 +1,22 @@
+"""Paths between the planned views (Sec. IV-C of the paper): SLERP/axis-projection interpolation
+into dense, evenly spaced poses and RelaxedIK-style IK to the joint-space initial path q(t).
+
+    poses = densify(plan.T_world_cam, plan.center, InterpolationConfig(spacing=0.01))
+    joint_path = solve_joint_path(robot, poses, q_start, q_hints=plan.q)
+"""
+
+from osvp_jax.path.interpolate import InterpolationConfig, PosePath, densify, interpolate_batch, interpolate_pose
+from osvp_jax.path.interpolate import quaternions_wxyz
+from osvp_jax.path.joint_path import JointPath, JointPathConfig, solve_joint_path
+
+__all__ = [
+    "InterpolationConfig",
+    "JointPath",
+    "JointPathConfig",
+    "PosePath",
+    "densify",
+    "interpolate_batch",
+    "interpolate_pose",
+    "quaternions_wxyz",
+    "solve_joint_path",
+]

@@ -1,0 +1,132 @@
+"""The joint-space initial path q(t) by RelaxedIK-style IK along the dense poses (Sec. IV-C).
+
+Each pose is solved from the previous waypoint's solution (warm start) with a smoothness groove
+toward it, in one jitted `lax.scan` over the (padded) path. Waypoints that miss the tolerances or
+jump by more than `max_joint_step` are re-solved from many seeds at once (vmap: random
+configurations, the previous and next waypoints, the views' own IK solutions), keeping the solution
+closest to the previous waypoint. What still fails is reported in `success` and `message`; it is never
+silently kept as a success.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kinematics.model import Robot
+from osvp_jax.path.interpolate import PosePath, _bucket
+from osvp_jax.planner import ik as ik_core
+
+
+@dataclasses.dataclass(frozen=True)
+class JointPathConfig:
+    """Static settings of the path IK."""
+
+    ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=20)  # per warm-started waypoint
+    retry_ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=60)  # for the multi-seed retries
+    n_retry_seeds: int = 64
+    max_joint_step: float = 0.3  # [rad] largest |q_i - q_{i-1}| accepted between waypoints
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class JointPath:
+    """q (K, 7) [rad] with per-waypoint errors and success; ok when every waypoint succeeded."""
+
+    q: np.ndarray
+    position_error: np.ndarray  # (K,) [m]
+    rotation_error: np.ndarray  # (K,) [rad]
+    success: np.ndarray  # (K,) bool: within tolerances and no jump beyond max_joint_step
+    max_joint_step: float  # [rad]
+    message: str
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.success.all())
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _scan_path(robot, p, R, mask, q_start, weights, config: ik_core.IKConfig):
+    def body(q_prev, xs):
+        p_i, R_i, m_i = xs
+        res = ik_core.solve_single(robot, p_i, R_i, q_prev, q_prev, weights, config)
+        q_next = jnp.where(m_i, res.q, q_prev)
+        return q_next, res
+
+    _, out = jax.lax.scan(body, q_start, (p, R, mask))
+    return out
+
+
+def solve_joint_path(
+    robot: Robot,
+    path: PosePath,
+    q_start,
+    config: JointPathConfig = JointPathConfig(),
+    weights: ik_core.IKWeights | None = None,
+    q_hints=None,
+) -> JointPath:
+    """IK along the dense poses from q_start (7,) [rad]; q_hints (H, 7) are extra retry seeds."""
+    weights = weights if weights is not None else ik_core.IKWeights(smoothness=0.01)
+    dtype = robot.lower.dtype
+    K = len(path)
+    m = _bucket(K)
+    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])
+    mask = np.arange(m) < K
+    q_start = np.asarray(q_start, np.float64)
+    if q_start.shape != (robot.n_dof,) or not np.isfinite(q_start).all():
+        raise ValueError(f"q_start must be a finite ({robot.n_dof},) configuration, got {q_start!r}")
+    p = jnp.asarray(pad(path.p_world), dtype)
+    R = jnp.asarray(pad(path.R_world_cam), dtype)
+    out = _scan_path(robot, p, R, mask, jnp.asarray(q_start, dtype), weights, config.ik)
+    q = np.array(out.q, np.float64)[:K]
+    pos = np.array(out.position_error, np.float64)[:K]
+    rot = np.array(out.rotation_error, np.float64)[:K]
+    good = np.array(out.success)[:K]
+
+    def jumps(q):
+        prev = np.concatenate([q_start[None], q[:-1]])
+        return np.abs(q - prev).max(axis=1)
+
+    bad = np.flatnonzero(~good | (jumps(q) > config.max_joint_step))
+    if len(bad):
+        key = jax.random.key(config.seed)
+        base = np.asarray(ik_core.random_seeds(robot, key, config.n_retry_seeds), np.float64)
+        # no smoothness pull in the retries (a far previous waypoint would bias the pose); the seed
+        # nearest to the previous waypoint is picked instead
+        retry_weights = dataclasses.replace(weights, smoothness=0.0)
+        hints = np.zeros((0, robot.n_dof)) if q_hints is None else np.asarray(q_hints, np.float64)
+        for i in bad:  # in order, so each retry sees the fixed previous waypoint
+            prev = q_start if i == 0 else q[i - 1]
+            prev_ok = i == 0 or good[i - 1]
+            nxt = q[min(i + 1, K - 1)]
+            seeds = np.concatenate([prev[None], nxt[None], hints, base]).astype(dtype)
+            res = ik_core.solve_seeds(
+                robot, jnp.asarray(path.p_world[i : i + 1], dtype), jnp.asarray(path.R_world_cam[i : i + 1], dtype),
+                jnp.asarray(seeds), jnp.asarray(prev[None], dtype), retry_weights, config.retry_ik,
+            )
+            near = np.abs(np.asarray(res.q)[0] - prev).max(axis=1) <= config.max_joint_step
+            idx, found = ik_core.pick_best(res, usable=near[None], q_ref=prev)
+            if not found[0] or not prev_ok:  # a failed previous waypoint is no anchor: nearest success
+                idx, found = ik_core.pick_best(res, q_ref=prev)
+            j = int(idx[0])
+            if found[0] or np.asarray(res.objective)[0, j] < np.inf:
+                q[i] = np.asarray(res.q, np.float64)[0, j]
+                pos[i] = float(res.position_error[0, j])
+                rot[i] = float(res.rotation_error[0, j])
+                good[i] = bool(res.success[0, j])
+    step = jumps(q)
+    success = good & (step <= config.max_joint_step)
+    n_fail = int((~success).sum())
+    msg = "all waypoints solved" if n_fail == 0 else (
+        f"{n_fail} of {K} waypoints failed (IK beyond {float(weights.tol_position) * 1e3:.1f} mm / "
+        f"{float(weights.tol_rotation):.3f} rad or a joint step > {config.max_joint_step} rad): first at "
+        f"index {int(np.flatnonzero(~success)[0])}")
+    return JointPath(q=q, position_error=pos, rotation_error=rot, success=success,
+                     max_joint_step=float(step.max()), message=msg)
+
+
+__all__ = ["JointPath", "JointPathConfig", "solve_joint_path"]
