@@ -1,0 +1,274 @@
+"""Global planner (issue 5): losses, set cover, order, interpolation, IK, plans on analytic and bunny priors."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import trimesh
+from conftest import shared_path
+
+from osvp_jax import losses
+from osvp_jax.frames import Intrinsics
+from osvp_jax.path import InterpolationConfig, densify, solve_joint_path
+from osvp_jax.planner import (
+    PlannerConfig,
+    Prior,
+    ViewSpaceConfig,
+    VisibilityConfig,
+    greedy_cover,
+    held_karp,
+    heuristic_path,
+    ik,
+    plan_views,
+    set_cover,
+    sphere_avoiding_distances,
+)
+from osvp_jax.planner.ordering import path_cost
+from osvp_jax.planner.viewspace import look_at_rotation
+
+SMALL = PlannerConfig(
+    view_space=ViewSpaceConfig(n_surface_views=24, n_sphere_views=16, n_seeds=6),
+    visibility=VisibilityConfig(intrinsics=Intrinsics.realsense_d435(160, 120)),
+)
+
+
+# --- losses (Eq. 13 and RelaxedIK's swamp) -------------------------------------------------------
+def test_groove_and_swamp_values():
+    x = jnp.array([0.0, 0.1, -0.3])
+    expect = -np.exp(-np.asarray(x) ** 2 / (2 * 0.01)) + 10 * np.asarray(x) ** 2
+    np.testing.assert_allclose(losses.groove(x), expect, rtol=1e-6)
+    lo, hi = -2.0, 1.0
+    # flat -1 at the centre, 95% of the wall (f1 + f2 = 20) at the bounds: 20 * 0.95 - 1 = 18
+    np.testing.assert_allclose(losses.swamp(jnp.array([-0.5, lo, hi]), lo, hi), [-1.0, 18.0, 18.0], rtol=1e-5)
+
+
+# --- set cover -----------------------------------------------------------------------------------
+def _brute_cover(A, k=1, forced=()):
+    M, _ = A.shape
+    count = A.sum(0)
+    demand = np.minimum(count, k)
+    for size in range(M + 1):
+        for S in itertools.combinations(range(M), size):
+            if not set(forced) <= set(S):
+                continue
+            if (A[list(S)].sum(0) >= demand).all():
+                return size
+    raise AssertionError("no cover")
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_set_cover_equals_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    A = rng.random((9, 20)) < 0.25
+    A[:, 0] = False  # one uncoverable point
+    for k, forced in ((1, ()), (1, (seed % 9,)), (2, ())):
+        res = set_cover(sp.csr_matrix(A), k=k, forced=forced)
+        assert res.status == "optimal"
+        assert len(res.selected) == _brute_cover(A, k, forced)
+        assert set(forced) <= set(res.selected.tolist())
+        hits = A[res.selected].sum(0)
+        assert (hits >= res.demand).all() and not res.coverable[0]
+        assert (res.covered == res.coverable).all()
+    g = greedy_cover(sp.csr_matrix(A), np.minimum(A.sum(0), 1))
+    assert (A[g].sum(0) >= np.minimum(A.sum(0), 1)).all()
+
+
+def test_set_cover_bad_input():
+    with pytest.raises(ValueError, match="k"):
+        set_cover(np.ones((2, 2), bool), k=0)
+    with pytest.raises(ValueError, match="forced"):
+        set_cover(np.ones((2, 2), bool), forced=(5,))
+
+
+# --- order ---------------------------------------------------------------------------------------
+def test_sphere_avoiding_distance_analytic():
+    P = np.array([[2.0, 0, 0], [-2.0, 0, 0], [2.0, 0.5, 0]])
+    D = sphere_avoiding_distances(P, np.zeros(3), 1.0)
+    assert D[0, 1] == pytest.approx(2 * math.sqrt(3) + math.pi / 3, rel=1e-9)  # tangent + arc + tangent
+    assert D[0, 2] == pytest.approx(0.5, rel=1e-12)  # the segment misses the sphere: straight
+    np.testing.assert_allclose(D, D.T)
+
+
+@pytest.mark.parametrize("n", [3, 5, 7, 8])
+def test_held_karp_equals_brute_force(n):
+    rng = np.random.default_rng(n)
+    P = rng.normal(size=(n, 3))
+    D = sphere_avoiding_distances(P, np.zeros(3), 0.6)
+    order, cost = held_karp(D, start=0)
+    brute = min(path_cost(D, (0,) + p) for p in itertools.permutations(range(1, n)))
+    assert cost == pytest.approx(brute, rel=1e-12)
+    assert order[0] == 0 and sorted(order.tolist()) == list(range(n))
+    assert path_cost(D, order) == pytest.approx(cost, rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_heuristic_within_5_percent_of_exact_n12(seed):
+    rng = np.random.default_rng(100 + seed)
+    D = sphere_avoiding_distances(rng.normal(size=(12, 3)), np.zeros(3), 0.6)
+    _, exact = held_karp(D)
+    order, cost = heuristic_path(D)
+    assert order[0] == 0 and sorted(order.tolist()) == list(range(12))
+    assert exact - 1e-9 <= cost <= 1.05 * exact
+
+
+# --- interpolation -------------------------------------------------------------------------------
+def _views(center, dirs, radii):
+    dirs = np.asarray(dirs, float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    P = center + np.asarray(radii)[:, None] * dirs
+    T = np.tile(np.eye(4), (len(P), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = look_at_rotation(P, np.broadcast_to(center, P.shape)), P
+    return T
+
+
+def _check_rotations(R):
+    np.testing.assert_allclose(np.einsum("kji,kjl->kil", R, R), np.broadcast_to(np.eye(3), R.shape), atol=2e-6)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=2e-6)
+
+
+def test_interpolation_exact_section_iv_c():
+    c = np.array([0.55, 0.0, 0.1])
+    T = _views(c, [[0, 0, 1], [1, 0, 0.2], [0.2, 1, 0.6], [-0.5, 0.4, 0.3]], [0.3] * 4)
+    cfg = InterpolationConfig(spacing=0.01, exact_endpoints=False)
+    path = densify(T, c, cfg)
+    # endpoints exact; constant radius (unit directions); z_c toward c everywhere
+    np.testing.assert_allclose(path.T_world_cam[path.view_index], T, atol=1e-12)
+    rel = path.p_world - c
+    np.testing.assert_allclose(np.linalg.norm(rel, axis=1), 0.3, atol=1e-6)
+    np.testing.assert_allclose(path.R_world_cam[:, :, 2], -rel / 0.3, atol=1e-5)
+    _check_rotations(path.R_world_cam)
+    # evenly spaced: chords all about the spacing; no flip: small rotation steps and quaternions continuous
+    steps = np.linalg.norm(np.diff(path.p_world, axis=0), axis=1)
+    assert steps.max() <= 0.0101 and steps.min() >= 0.005
+    rel_R = np.einsum("kji,kjl->kil", path.R_world_cam[:-1], path.R_world_cam[1:])
+    angles = np.arccos(np.clip((np.trace(rel_R, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert angles.max() < 0.1
+    assert (np.sum(path.quat_wxyz[1:] * path.quat_wxyz[:-1], axis=1) > 0.99).all()
+    np.testing.assert_allclose(np.linalg.norm(path.quat_wxyz, axis=1), 1.0, atol=1e-9)
+    # SLERP closed form at the middle of the first segment (a = +z, b along +x tilted)
+    a = np.array([0, 0, 1.0])
+    b = np.array([1, 0, 0.2]) / np.linalg.norm([1, 0, 0.2])
+    th = np.arccos(a @ b)
+    seg0 = path.segment == 0
+    t = path.t[seg0]
+    expect = (np.sin((1 - t) * th)[:, None] * a + np.sin(t * th)[:, None] * b) / np.sin(th)
+    np.testing.assert_allclose(rel[seg0] / 0.3, expect, atol=2e-6)
+
+
+def test_interpolation_radius_linear_and_endpoint_axes():
+    c = np.zeros(3)
+    T = _views(c, [[0, 0, 1], [0, 1, 1]], [0.3, 0.4])
+    T[1, :3, :3] = T[1, :3, :3] @ trimesh.transformations.rotation_matrix(0.3, [1, 0, 0])[:3, :3]  # off-centre axis
+    path = densify(T, c, InterpolationConfig(spacing=0.005))
+    np.testing.assert_allclose(np.linalg.norm(path.p_world, axis=1), 0.3 + 0.1 * path.t, atol=1e-6)
+    np.testing.assert_allclose(path.R_world_cam[-1], T[1, :3, :3], atol=1e-12)
+    _check_rotations(path.R_world_cam)
+    from osvp_jax.path import interpolate_batch
+
+    p, R = interpolate_batch(T[:1], T[1:], c, jnp.array([0.0, 1.0])[:1])
+    np.testing.assert_allclose(np.asarray(R)[0], T[0, :3, :3], atol=1e-6)
+    with pytest.raises(ValueError, match="centre"):
+        densify(np.tile(np.eye(4), (2, 1, 1)), np.zeros(3))
+
+
+# --- IK ------------------------------------------------------------------------------------------
+def test_ik_random_reachable_poses(robot):
+    rng = np.random.default_rng(7)
+    lo, hi = np.asarray(robot.lower), np.asarray(robot.upper)
+    Q = rng.uniform(lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo), (24, 7)).astype(np.float32)
+    T = np.asarray(robot.camera_pose(Q), np.float64)
+    seeds = ik.random_seeds(robot, jax.random.key(0), 16)
+    res = ik.solve_seeds(robot, T[:, :3, 3], T[:, :3, :3], seeds, np.zeros_like(Q), ik.IKWeights(), ik.IKConfig())
+    best, found = ik.pick_best(res)
+    assert found.all()
+    q = np.asarray(res.q)[np.arange(24), best]
+    T_sol = np.asarray(robot.camera_pose(q), np.float64)  # independent check by FK
+    assert np.linalg.norm(T_sol[:, :3, 3] - T[:, :3, 3], axis=1).max() <= 1e-3
+    rel = np.einsum("kji,kjl->kil", T_sol[:, :3, :3], T[:, :3, :3])
+    ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    assert ang.max() <= 0.01
+    assert bool(robot.within_limits(q).all())
+
+
+def test_joint_path_along_interpolated_poses(robot):
+    q_a = np.asarray(robot.home, np.float64)
+    q_b = q_a + np.array([0.4, -0.2, 0.1, 0.3, 0.0, -0.2, 0.3])
+    T = np.asarray(robot.camera_pose(np.stack([q_a, q_b])), np.float64)
+    center = np.array([0.55, 0.0, 0.1])
+    path = densify(T, center, InterpolationConfig(spacing=0.01))
+    jp = solve_joint_path(robot, path, q_a)
+    assert jp.ok, jp.message
+    T_sol = np.asarray(robot.camera_pose(jp.q), np.float64)
+    assert np.linalg.norm(T_sol[:, :3, 3] - path.p_world, axis=1).max() <= 1e-3
+    assert jp.max_joint_step <= 0.3 and bool(robot.within_limits(jp.q).all())
+
+
+# --- plans ---------------------------------------------------------------------------------------
+def _bunny_prior(n_points=300):
+    m = trimesh.load(shared_path("objects", "bunny.obj"), force="mesh")
+    m.merge_vertices()
+    m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))  # file's +y up -> +z
+    m.apply_scale(0.15 / m.extents.max())
+    m.apply_translation(np.r_[0.55, 0.0, 0.1] - np.r_[m.bounds.mean(0)[:2], m.bounds[0, 2]])
+    return Prior.from_mesh(m, n_points, seed=0)
+
+
+def _independent_visibility(T, prior, cfg):
+    """Frustum by the camera matrix, occlusion by trimesh's pure-Python triangle intersector."""
+    caster = trimesh.ray.ray_triangle.RayMeshIntersector(prior.mesh)
+    K = cfg.intrinsics.K
+    seen = np.zeros(prior.n_points, bool)
+    for Tv in T:
+        p_cam = (prior.surface_points - Tv[:3, 3]) @ Tv[:3, :3]
+        uvw = p_cam @ K.T
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        to_cam = Tv[:3, 3] - prior.surface_points
+        dist = np.linalg.norm(to_cam, axis=1)
+        ok = (p_cam[:, 2] >= cfg.near) & (p_cam[:, 2] <= cfg.far)
+        ok &= (u >= -0.5) & (u <= cfg.intrinsics.width - 0.5) & (v >= -0.5) & (v <= cfg.intrinsics.height - 0.5)
+        ok &= np.einsum("ij,ij->i", to_cam, prior.surface_normals) / dist >= np.cos(np.deg2rad(cfg.max_incidence_deg))
+        idx = np.flatnonzero(ok)
+        origins = np.repeat(Tv[None, :3, 3], len(idx), axis=0)
+        dirs = -to_cam[idx] / dist[idx, None]
+        loc, ray, _ = caster.intersects_location(origins, dirs, multiple_hits=False)
+        first = np.full(len(idx), np.inf)
+        first[ray] = np.linalg.norm(loc - origins[ray], axis=1)
+        seen[idx[first >= dist[idx] - cfg.occlusion_tol]] = True
+    return seen
+
+
+def test_bunny_plan_coverage_adds_up(robot):
+    prior = _bunny_prior()
+    plan = plan_views(prior, robot, np.asarray(robot.home), SMALL)
+    assert not plan.fallback and plan.cover.status == "optimal", plan.messages
+    assert plan.n_views >= 2 and plan.order_exact
+    np.testing.assert_allclose(plan.T_world_cam[0], np.asarray(robot.camera_pose(robot.home)), atol=1e-6)
+    seen = _independent_visibility(plan.T_world_cam, prior, SMALL.visibility)
+    coverable = np.asarray(plan.visibility.sum(0)).ravel() > 0
+    # the union of the selected views' ray-cast coverage is the reported coverage (= all coverable)
+    assert (seen & coverable).sum() / coverable.sum() == pytest.approx(plan.coverage, abs=0.01)
+    assert plan.coverage == 1.0
+    # every selected view is reachable: its q reproduces its pose and respects the limits
+    T_q = np.asarray(robot.camera_pose(plan.q), np.float64)
+    np.testing.assert_allclose(T_q, plan.T_world_cam, atol=1e-5)
+    assert bool(robot.within_limits(plan.q).all())
+
+
+def test_bad_input_fallbacks(robot):
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.06)
+    empty = Prior(np.zeros((0, 3)), np.zeros((0, 3)), trimesh.Trimesh(), np.array([0.55, 0.0, 0.1]))
+    plan = plan_views(empty, robot, np.asarray(robot.home), SMALL)
+    assert plan.fallback and "empty prior" in plan.messages[0] and plan.n_views >= 1
+    far = Prior.from_mesh(sphere.copy().apply_translation([3.0, 0.0, 0.5]), 100)
+    plan = plan_views(far, robot, np.asarray(robot.home), SMALL)
+    assert plan.fallback and plan.n_views == 1 and "reachable" in " ".join(plan.messages)
+    with pytest.raises(ValueError, match="surface_normals"):
+        Prior(np.zeros((3, 3)), np.zeros((2, 3)), sphere, np.zeros(3))
+    with pytest.raises(ValueError, match="q_start"):
+        plan_views(far, robot, np.zeros(6), SMALL)
