@@ -27,8 +27,8 @@ class JointPathConfig:
     """Static settings of the path IK."""
 
     ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=20)  # per warm-started waypoint
-    retry_ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=60)  # for the multi-seed retries
-    n_retry_seeds: int = 64
+    retry_ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=40)  # for the multi-seed retries
+    n_retry_seeds: int = 24
     max_joint_step: float = 0.3  # [rad] largest |q_i - q_{i-1}| accepted between waypoints
     seed: int = 0
 
@@ -91,33 +91,43 @@ def solve_joint_path(
         prev = np.concatenate([q_start[None], q[:-1]])
         return np.abs(q - prev).max(axis=1)
 
-    bad = np.flatnonzero(~good | (jumps(q) > config.max_joint_step))
-    if len(bad):
-        key = jax.random.key(config.seed)
-        base = np.asarray(ik_core.random_seeds(robot, key, config.n_retry_seeds), np.float64)
-        # no smoothness pull in the retries (a far previous waypoint would bias the pose); the seed
-        # nearest to the previous waypoint is picked instead
-        retry_weights = dataclasses.replace(weights, smoothness=0.0)
-        hints = np.zeros((0, robot.n_dof)) if q_hints is None else np.asarray(q_hints, np.float64)
-        for i in bad:  # in order, so each retry sees the fixed previous waypoint
+    # retries: every bad waypoint from the same seeds in one batched call (random configurations and
+    # the views' own solutions), then, in path order, the success nearest to the previous waypoint
+    # (within max_joint_step when one is); two rounds, since a fixed waypoint can leave its successor
+    # with a jump. No smoothness pull here: a far previous waypoint would bias the pose.
+    retry_weights = dataclasses.replace(weights, smoothness=0.0)
+    base = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed), config.n_retry_seeds), np.float64)
+    hints = np.zeros((0, robot.n_dof)) if q_hints is None else np.asarray(q_hints, np.float64).reshape(-1, robot.n_dof)
+    seeds = np.concatenate([hints, base])
+    for _ in range(2):
+        bad = np.flatnonzero(~good | (jumps(q) > config.max_joint_step))
+        if len(bad) == 0:
+            break
+        nb = max(8, 1 << (len(bad) - 1).bit_length())
+        rows = np.concatenate([bad, np.repeat(bad[-1:], nb - len(bad))])
+        # per bad waypoint: its neighbours' current solutions, then the shared seeds; flattened
+        own = np.stack([np.concatenate([[q_start], q])[rows], q[np.minimum(rows + 1, K - 1)]], axis=1)
+        S = own.shape[1] + len(seeds)
+        init = np.concatenate([own, np.broadcast_to(seeds, (nb,) + seeds.shape)], axis=1).reshape(-1, robot.n_dof)
+        flat = ik_core.solve(
+            robot, jnp.asarray(np.repeat(path.p_world[rows], S, axis=0), dtype),
+            jnp.asarray(np.repeat(path.R_world_cam[rows], S, axis=0), dtype), jnp.asarray(init, dtype),
+            jnp.asarray(init, dtype), retry_weights, config.retry_ik,
+        )
+        res = jax.tree.map(lambda x: np.asarray(x).reshape((nb, S) + x.shape[1:]), flat)
+        rq = np.asarray(res.q, np.float64)
+        rok = np.asarray(res.success)
+        for r, i in enumerate(bad):  # in path order, so each choice sees the fixed previous waypoint
             prev = q_start if i == 0 else q[i - 1]
-            prev_ok = i == 0 or good[i - 1]
-            nxt = q[min(i + 1, K - 1)]
-            seeds = np.concatenate([prev[None], nxt[None], hints, base]).astype(dtype)
-            res = ik_core.solve_seeds(
-                robot, jnp.asarray(path.p_world[i : i + 1], dtype), jnp.asarray(path.R_world_cam[i : i + 1], dtype),
-                jnp.asarray(seeds), jnp.asarray(prev[None], dtype), retry_weights, config.retry_ik,
-            )
-            near = np.abs(np.asarray(res.q)[0] - prev).max(axis=1) <= config.max_joint_step
-            idx, found = ik_core.pick_best(res, usable=near[None], q_ref=prev)
-            if not found[0] or not prev_ok:  # a failed previous waypoint is no anchor: nearest success
-                idx, found = ik_core.pick_best(res, q_ref=prev)
-            j = int(idx[0])
-            if found[0] or np.asarray(res.objective)[0, j] < np.inf:
-                q[i] = np.asarray(res.q, np.float64)[0, j]
-                pos[i] = float(res.position_error[0, j])
-                rot[i] = float(res.rotation_error[0, j])
-                good[i] = bool(res.success[0, j])
+            cand_q = np.concatenate([rq[r][rok[r]], q[i][None]]) if good[i] else rq[r][rok[r]]
+            if len(cand_q) == 0:
+                continue
+            step_i = np.abs(cand_q - prev).max(axis=1)
+            j = int(np.argmin(step_i))
+            if good[i] and j == len(cand_q) - 1:
+                continue  # the scan's own solution is still the nearest
+            k = int(np.flatnonzero(rok[r])[j])
+            q[i], pos[i], rot[i], good[i] = rq[r, k], float(res.position_error[r, k]), float(res.rotation_error[r, k]), True
     step = jumps(q)
     success = good & (step <= config.max_joint_step)
     n_fail = int((~success).sum())

@@ -128,14 +128,18 @@ def generate_candidates(prior: Prior, config: ViewSpaceConfig) -> tuple[np.ndarr
 def robot_collision_free(
     robot: Robot, q: np.ndarray, prior: Prior, config: ViewSpaceConfig, tree: cKDTree | None = None
 ) -> np.ndarray:
-    """True where no collision sphere at q (..., 7) is within collision_margin of M_p or below the table
-    (link0's spheres excepted); shape q.shape[:-1]."""
+    """True where no collision sphere at q (..., 7) is within collision_margin of M_p's surface points,
+    inside M_p (by the nearest oriented point, within the prior's radius of the surface) or below the
+    table (link0's spheres excepted); shape q.shape[:-1]."""
     centers = np.asarray(robot.sphere_centers(q), np.float64)  # (..., S, 3)
     radii = np.asarray(robot.sphere_radii, np.float64)
     not_base = np.asarray(robot.sphere_link) != robot.link_index("link0")
     table_ok = np.all((centers[..., 2] - radii >= config.table_height + config.collision_margin) | ~not_base, -1)
     sd = signed_distance(prior, centers, tree)
-    object_ok = np.all(sd >= radii + config.collision_margin, axis=-1)
+    # "inside" by the nearest normal is trusted only within the prior's radius of its surface: far
+    # away the nearest point's normal says nothing (e.g. the base beside a pot's downward bottom)
+    inside = (sd < 0) & (-sd < prior.radius)
+    object_ok = np.all((np.abs(sd) >= radii + config.collision_margin) & ~inside, axis=-1)
     return table_ok & object_ok
 
 
