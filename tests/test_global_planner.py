@@ -48,6 +48,14 @@ def test_groove_and_swamp_values():
     np.testing.assert_allclose(losses.swamp(jnp.array([-0.5, lo, hi]), lo, hi), [-1.0, 18.0, 18.0], rtol=1e-5)
 
 
+def test_loss_gradients_match_finite_differences(x64):
+    x = jnp.linspace(-0.7, 0.9, 17, dtype=jnp.float64)
+    h = 1e-6
+    for f in (lambda v: losses.groove(v), lambda v: losses.swamp(v, -1.0, 1.2)):
+        fd = (f(x + h) - f(x - h)) / (2 * h)
+        np.testing.assert_allclose(jax.vmap(jax.grad(f))(x), fd, rtol=1e-6, atol=1e-6)
+
+
 # --- set cover -----------------------------------------------------------------------------------
 def _brute_cover(A, k=1, forced=()):
     M, _ = A.shape
@@ -77,6 +85,15 @@ def test_set_cover_equals_brute_force(seed):
         assert (res.covered == res.coverable).all()
     g = greedy_cover(sp.csr_matrix(A), np.minimum(A.sum(0), 1))
     assert (A[g].sum(0) >= np.minimum(A.sum(0), 1)).all()
+
+
+def test_set_cover_time_out_falls_back_to_greedy():
+    rng = np.random.default_rng(0)
+    A = sp.csr_matrix(rng.random((150, 400)) < 0.04)  # HiGHS needs seconds for this one
+    res = set_cover(A, time_limit=1e-3)
+    assert res.status in ("greedy", "time_limit")
+    assert ("not minimal" in res.message) or ("incumbent" in res.message)
+    assert (res.covered == res.coverable).all() and res.coverable.sum() == 398
 
 
 def test_set_cover_bad_input():
@@ -194,6 +211,22 @@ def test_ik_random_reachable_poses(robot):
     ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))
     assert ang.max() <= 0.01
     assert bool(robot.within_limits(q).all())
+    # new weights and tolerances are arrays: no recompilation
+    n_compiled = ik.solve_seeds._cache_size()
+    w2 = ik.IKWeights(position=5.0, orientation=4.0, limits=0.2, tol_position=2e-3)
+    ik.solve_seeds(robot, T[:, :3, 3], T[:, :3, :3], seeds, np.zeros_like(Q), w2, ik.IKConfig())
+    assert ik.solve_seeds._cache_size() == n_compiled
+
+
+def test_interpolation_nan_safe_at_equal_views(robot):
+    from osvp_jax.path import interpolate_pose
+
+    T = np.asarray(robot.camera_pose(robot.home), np.float64)
+    c = np.array([0.37, 0.02, 0.1])
+    p, R = interpolate_pose(jnp.asarray(T), jnp.asarray(T), jnp.asarray(c), 0.5)
+    np.testing.assert_allclose(p, T[:3, 3], atol=1e-6)
+    g = jax.grad(lambda t: jnp.sum(interpolate_pose(jnp.asarray(T), jnp.asarray(T), jnp.asarray(c), t)[1]))(0.5)
+    assert np.isfinite(g)
 
 
 def test_joint_path_along_interpolated_poses(robot):
