@@ -1,0 +1,142 @@
+"""The joint-space initial path q(t) by RelaxedIK-style IK along the dense poses (Sec. IV-C).
+
+Each pose is solved from the previous waypoint's solution (warm start) with a smoothness groove
+toward it, in one jitted `lax.scan` over the (padded) path. Waypoints that miss the tolerances or
+jump by more than `max_joint_step` are re-solved from many seeds at once (vmap: random
+configurations, the previous and next waypoints, the views' own IK solutions), keeping the solution
+closest to the previous waypoint. What still fails is reported in `success` and `message`; it is never
+silently kept as a success.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from kinematics.model import Robot
+from osvp_jax.path.interpolate import PosePath, _bucket
+from osvp_jax.planner import ik as ik_core
+
+
+@dataclasses.dataclass(frozen=True)
+class JointPathConfig:
+    """Static settings of the path IK."""
+
+    ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=20)  # per warm-started waypoint
+    retry_ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=40)  # for the multi-seed retries
+    n_retry_seeds: int = 24
+    max_joint_step: float = 0.3  # [rad] largest |q_i - q_{i-1}| accepted between waypoints
+    seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class JointPath:
+    """q (K, 7) [rad] with per-waypoint errors and success; ok when every waypoint succeeded."""
+
+    q: np.ndarray
+    position_error: np.ndarray  # (K,) [m]
+    rotation_error: np.ndarray  # (K,) [rad]
+    success: np.ndarray  # (K,) bool: within tolerances and no jump beyond max_joint_step
+    max_joint_step: float  # [rad]
+    message: str
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.success.all())
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _scan_path(robot, p, R, mask, q_start, weights, config: ik_core.IKConfig):
+    def body(q_prev, xs):
+        p_i, R_i, m_i = xs
+        res = ik_core.solve_single(robot, p_i, R_i, q_prev, q_prev, weights, config)
+        q_next = jnp.where(m_i, res.q, q_prev)
+        return q_next, res
+
+    _, out = jax.lax.scan(body, q_start, (p, R, mask))
+    return out
+
+
+def solve_joint_path(
+    robot: Robot,
+    path: PosePath,
+    q_start,
+    config: JointPathConfig = JointPathConfig(),
+    weights: ik_core.IKWeights | None = None,
+    q_hints=None,
+) -> JointPath:
+    """IK along the dense poses from q_start (7,) [rad]; q_hints (H, 7) are extra retry seeds."""
+    weights = weights if weights is not None else ik_core.IKWeights(smoothness=0.01)
+    dtype = robot.lower.dtype
+    K = len(path)
+    m = _bucket(K)
+    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])
+    mask = np.arange(m) < K
+    q_start = np.asarray(q_start, np.float64)
+    if q_start.shape != (robot.n_dof,) or not np.isfinite(q_start).all():
+        raise ValueError(f"q_start must be a finite ({robot.n_dof},) configuration, got {q_start!r}")
+    p = jnp.asarray(pad(path.p_world), dtype)
+    R = jnp.asarray(pad(path.R_world_cam), dtype)
+    out = _scan_path(robot, p, R, mask, jnp.asarray(q_start, dtype), weights, config.ik)
+    q = np.array(out.q, np.float64)[:K]
+    pos = np.array(out.position_error, np.float64)[:K]
+    rot = np.array(out.rotation_error, np.float64)[:K]
+    good = np.array(out.success)[:K]
+
+    def jumps(q):
+        prev = np.concatenate([q_start[None], q[:-1]])
+        return np.abs(q - prev).max(axis=1)
+
+    # retries: every bad waypoint from the same seeds in one batched call (random configurations and
+    # the views' own solutions), then, in path order, the success nearest to the previous waypoint
+    # (within max_joint_step when one is); two rounds, since a fixed waypoint can leave its successor
+    # with a jump. No smoothness pull here: a far previous waypoint would bias the pose.
+    retry_weights = dataclasses.replace(weights, smoothness=0.0)
+    base = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed), config.n_retry_seeds), np.float64)
+    hints = np.zeros((0, robot.n_dof)) if q_hints is None else np.asarray(q_hints, np.float64).reshape(-1, robot.n_dof)
+    seeds = np.concatenate([hints, base])
+    for _ in range(2):
+        bad = np.flatnonzero(~good | (jumps(q) > config.max_joint_step))
+        if len(bad) == 0:
+            break
+        nb = max(8, 1 << (len(bad) - 1).bit_length())
+        rows = np.concatenate([bad, np.repeat(bad[-1:], nb - len(bad))])
+        # per bad waypoint: its neighbours' current solutions, then the shared seeds; flattened
+        own = np.stack([np.concatenate([[q_start], q])[rows], q[np.minimum(rows + 1, K - 1)]], axis=1)
+        S = own.shape[1] + len(seeds)
+        init = np.concatenate([own, np.broadcast_to(seeds, (nb,) + seeds.shape)], axis=1).reshape(-1, robot.n_dof)
+        flat = ik_core.solve(
+            robot, jnp.asarray(np.repeat(path.p_world[rows], S, axis=0), dtype),
+            jnp.asarray(np.repeat(path.R_world_cam[rows], S, axis=0), dtype), jnp.asarray(init, dtype),
+            jnp.asarray(init, dtype), retry_weights, config.retry_ik,
+        )
+        res = jax.tree.map(lambda x: np.asarray(x).reshape((nb, S) + x.shape[1:]), flat)
+        rq = np.asarray(res.q, np.float64)
+        rok = np.asarray(res.success)
+        for r, i in enumerate(bad):  # in path order, so each choice sees the fixed previous waypoint
+            prev = q_start if i == 0 else q[i - 1]
+            cand_q = np.concatenate([rq[r][rok[r]], q[i][None]]) if good[i] else rq[r][rok[r]]
+            if len(cand_q) == 0:
+                continue
+            step_i = np.abs(cand_q - prev).max(axis=1)
+            j = int(np.argmin(step_i))
+            if good[i] and j == len(cand_q) - 1:
+                continue  # the scan's own solution is still the nearest
+            k = int(np.flatnonzero(rok[r])[j])
+            q[i], pos[i], rot[i], good[i] = rq[r, k], float(res.position_error[r, k]), float(res.rotation_error[r, k]), True
+    step = jumps(q)
+    success = good & (step <= config.max_joint_step)
+    n_fail = int((~success).sum())
+    msg = "all waypoints solved" if n_fail == 0 else (
+        f"{n_fail} of {K} waypoints failed (IK beyond {float(weights.tol_position) * 1e3:.1f} mm / "
+        f"{float(weights.tol_rotation):.3f} rad or a joint step > {config.max_joint_step} rad): first at "
+        f"index {int(np.flatnonzero(~success)[0])}")
+    return JointPath(q=q, position_error=pos, rotation_error=rot, success=success,
+                     max_joint_step=float(step.max()), message=msg)
+
+
+__all__ = ["JointPath", "JointPathConfig", "solve_joint_path"]
