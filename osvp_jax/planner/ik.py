@@ -94,7 +94,7 @@ def _objective_parts(robot, q, p_target, R_target, q_prev, w: IKWeights, free_ro
     blocks = _residual_blocks(robot, q, p_target, R_target, q_prev, free_roll)
     norms = jnp.stack([_safe_norm(b) for b in blocks])
     weights = jnp.stack([jnp.asarray(w.position), jnp.asarray(w.orientation), jnp.asarray(w.smoothness)])
-    g = losses.groove(norms, c=w.groove_c, r=w.groove_r, p=w.groove_p)
+    g = losses.groove(norms, losses.GrooveParams(c=w.groove_c, r=w.groove_r, p=w.groove_p))
     lim = losses.swamp(q, robot.lower, robot.upper)
     return jnp.sum(weights * g) + w.limits * jnp.sum(lim), blocks, norms, weights
 
@@ -113,7 +113,7 @@ def solve_single(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWe
     """One IK solve (pure; batch it with vmap). p_target (3,) [m], R_target (3, 3), q_init, q_prev (n_dof,)."""
     free_roll = config.free_roll
     c, r, pw = weights.groove_c, weights.groove_r, weights.groove_p
-    dgroove = jax.vmap(jax.grad(lambda x: losses.groove(x, c=c, r=r, p=pw)))
+    dgroove = jax.vmap(jax.grad(lambda x: losses.groove(x, losses.GrooveParams(c=c, r=r, p=pw))))
     dswamp = jax.vmap(jax.grad(losses.swamp), in_axes=(0, 0, 0))
     d2swamp = jax.vmap(jax.grad(jax.grad(losses.swamp)), in_axes=(0, 0, 0))
 

@@ -7,7 +7,7 @@ vmappable over a batch of paths. The SDF phi: (N, 3) -> (N,) is an argument: ana
 (`analytic_sdf`), a mesh SDF or a network (`jax.tree_util.Partial(apply_fn, params)`).
 """
 
-from osvp_jax.replan import analytic_sdf, energies, groove, optimizer, window
+from osvp_jax.replan import analytic_sdf, energies, optimizer, window
 from osvp_jax.replan.analytic_sdf import as_sdf
 from osvp_jax.replan.energies import (
     TERMS,
@@ -20,8 +20,8 @@ from osvp_jax.replan.energies import (
     named_energy,
     total_energy,
 )
-from osvp_jax.replan.groove import GrooveParams, SwampParams, groove_derivative, swamp
-from osvp_jax.replan.groove import groove as groove_fn
+from osvp_jax.losses import GrooveParams, SwampParams, groove_derivative, swamp
+from osvp_jax.losses import groove as groove_fn
 from osvp_jax.replan.optimizer import (
     ReplanConfig,
     Replanner,
@@ -37,6 +37,6 @@ from osvp_jax.replan.optimizer import (
 __all__ = [
     "TERMS", "Context", "EnergyConfig", "GrooveParams", "ReplanConfig", "ReplanParams", "ReplanState", "Replanner",
     "StepInfo", "SwampParams", "Weights", "Window", "analytic_sdf", "as_sdf", "camera_errors", "check_sdf",
-    "energies", "gradient_descent", "groove", "groove_derivative", "groove_fn", "make_replanner", "named_energy",
+    "energies", "gradient_descent", "groove_derivative", "groove_fn", "make_replanner", "named_energy",
     "optimizer", "path_errors", "swamp", "total_energy", "window", "window_gradient",
 ]

@@ -31,7 +31,7 @@ import numpy as np
 from kinematics import fk
 from kinematics.model import Robot
 from osvp_jax.replan.analytic_sdf import safe_norm
-from osvp_jax.replan.groove import GrooveParams, SwampParams, groove, soft_exp, swamp
+from osvp_jax.losses import GrooveParams, SwampParams, groove, soft_exp, swamp
 
 N_NEIGHBOURS = 2  # fixed waypoints on each side of the window that enter the finite differences
 
