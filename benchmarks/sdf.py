@@ -91,6 +91,8 @@ def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: i
     out["update_first_s"] = float(times[0])  # includes compilation
     rest, kf = times[1:], np.asarray(kfs[1:])
     out["update_mean_s"] = float(rest.mean())
+    # The median is robust to the one update that first compiles the keyframe test (render_depth).
+    out["update_median_s"] = float(np.median(rest))
     out["update_max_s"] = float(rest.max())
     out["update_frame_s"] = float(rest[~kf].mean()) if (~kf).any() else None
     out["update_keyframe_s"] = float(rest[kf].mean()) if kf.any() else None
@@ -187,13 +189,13 @@ def main(argv=None) -> int:
         r = bench_preset(p, presets[p](), frames, shape, args.quick, cap)
         results.append(r)
     hdr = (f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
-           f"{'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
+           f"{'(median)':>8s} {'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
     print(hdr)
     for r in results:
         mm = r.get("online_median_mm")
         print(f"{r['preset']:7s} {r['points_per_step']:8d} {r['step_s'] * 1e3:7.1f}ms {r['prior_fit_s']:9.2f}s"
               f"{'*' if r['prior_scaled'] else ' '}{r['prior_compile_s']:8.1f}s {r['update_mean_s']:7.3f}s"
-              f"{'*' if r['update_scaled'] else ' '}{r['update_max_s']:6.2f}s "
+              f"{'*' if r['update_scaled'] else ' '}{r['update_median_s']:7.3f}s {r['update_max_s']:6.2f}s "
               f"{r['query_phi_1000_s'] * 1e3:6.2f}ms {r['query_phi_100000_s'] * 1e3:7.1f}ms "
               f"{r['query_phi_grad_1000_s'] * 1e3:6.2f}ms {r['query_phi_grad_100000_s'] * 1e3:7.1f}ms "
               f"{'' if mm is None else f'{mm:8.2f}'}")  # fmt: skip
