@@ -8,8 +8,8 @@ factors exactly as
 where P_k (joint k's link before its rotation) depends only on the joints before k and
 S_k = T_world_link^-1 T_world_F only on those after it. Column k of every Jacobian is `jax.jvp` of
 this product with respect to q_k alone: the forward-mode derivative of FK, with the common prefix and
-suffix of the chain shared between the columns rather than re-traced for each one (about 7x less
-work than `jax.jacfwd` through the whole chain; see benchmarks/kinematics.py). Tests compare every
+suffix of the chain shared between the columns rather than re-traced for each one (5-14x faster
+than `jax.jacfwd` through the whole chain, measured; see benchmarks/README.md). Tests compare every
 Jacobian with central finite differences and with MuJoCo's mj_jacSite / mj_jacBody.
 """
 
