@@ -18,13 +18,16 @@ from kinematics import fk, jacobians
 from kinematics.model import Robot
 
 
-def check_q(robot: Robot, q, name: str = "q") -> jax.Array:
-    """q as a float array of shape (..., n_dof); ValueError naming `name` if it is malformed."""
+def check_q(robot: Robot, q, name: str = "q", single: bool = False) -> jax.Array:
+    """q as a float array of shape (..., n_dof), or exactly (n_dof,) if `single`; ValueError naming
+    `name` if it is malformed (not an array, wrong shape, NaN or inf)."""
     if not isinstance(q, jax.Array | np.ndarray):
         try:
             q = np.asarray(q, dtype=np.float64)
         except (TypeError, ValueError) as err:
             raise ValueError(f"{name} must be an array of joint angles [rad], got {type(q).__name__}") from err
+    if single and q.shape != (robot.n_dof,):
+        raise ValueError(f"{name} must be one configuration of shape ({robot.n_dof},) [rad], got shape {tuple(q.shape)}")
     if q.ndim == 0 or q.shape[-1] != robot.n_dof:
         raise ValueError(
             f"{name} must have shape ({robot.n_dof},) or (..., {robot.n_dof}) for the {robot.n_dof} "

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kinematics import check_q
 from kinematics.model import Robot
 from osvp_jax.path.interpolate import PosePath, _bucket
 from osvp_jax.planner import ik as ik_core
@@ -76,9 +77,8 @@ def solve_joint_path(
     m = _bucket(K)
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])
     mask = np.arange(m) < K
+    check_q(robot, q_start, name="q_start", single=True)  # shape (7,), finite
     q_start = np.asarray(q_start, np.float64)
-    if q_start.shape != (robot.n_dof,) or not np.isfinite(q_start).all():
-        raise ValueError(f"q_start must be a finite ({robot.n_dof},) configuration, got {q_start!r}")
     p = jnp.asarray(pad(path.p_world), dtype)
     R = jnp.asarray(pad(path.R_world_cam), dtype)
     out = _scan_path(robot, p, R, mask, jnp.asarray(q_start, dtype), weights, config.ik)

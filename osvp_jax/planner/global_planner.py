@@ -14,6 +14,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
+from kinematics import check_q
 from kinematics.model import Robot
 from osvp_jax.planner import ik
 from osvp_jax.planner.ordering import EXACT_MAX, shortest_open_path, sphere_avoiding_distances
@@ -79,9 +80,8 @@ def plan_views(
     prior: Prior, robot: Robot, q_start, config: PlannerConfig = PlannerConfig(), weights: ik.IKWeights | None = None
 ) -> ViewPlan:
     """Plan V* for the prior M_p, starting at the robot configuration q_start (7,) [rad]."""
+    check_q(robot, q_start, name="q_start", single=True)  # shape (7,), finite
     q_start = np.asarray(q_start, np.float64)
-    if q_start.shape != (robot.n_dof,) or not np.isfinite(q_start).all():
-        raise ValueError(f"q_start must be a finite ({robot.n_dof},) configuration [rad], got {q_start!r}")
     if not bool(robot.within_limits(q_start, 1e-6)):
         raise ValueError(f"q_start {q_start.round(4).tolist()} is outside the joint limits")
     timings, messages, fallback = {}, [], False

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from kinematics import fk, jacobians
+from kinematics import check_q, fk, jacobians
 from kinematics.model import Robot
 from osvp_jax.replan import window as win_ops
 from osvp_jax.replan.analytic_sdf import as_sdf
@@ -203,10 +203,7 @@ def _check_path(q_path, robot: Robot, config: ReplanConfig) -> np.ndarray:
             f"the window ({config.window} waypoints) is longer than the path (q_path has {q.shape[-2]} "
             "waypoints); use a shorter ReplanConfig.window or a denser path"
         )
-    bad = ~np.isfinite(q)
-    if bad.any():
-        where = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(f"q_path must be finite; found {q[where]} at index {where}")
+    check_q(robot, q, name="q_path")  # finite
     lo, hi = np.asarray(robot.lower, np.float64), np.asarray(robot.upper, np.float64)
     out = (q < lo - 1e-6) | (q > hi + 1e-6)
     if out.any():
