@@ -63,11 +63,16 @@ def link_poses(robot: Robot, q: jax.Array) -> jax.Array:
     return homogeneous(*link_transforms(robot, q))
 
 
+def camera_from_chain(robot: Robot, Rs, ps) -> tuple[jax.Array, jax.Array]:
+    """R_world_cam, p_world_cam from the link frames of `chain`: the camera link times T_link_cam."""
+    R_link, p_link = Rs[robot.camera_link], ps[robot.camera_link]
+    return R_link @ robot.R_link_cam, R_link @ robot.p_link_cam + p_link
+
+
 def camera_transform(robot: Robot, q: jax.Array) -> tuple[jax.Array, jax.Array]:
     """R_world_cam (3, 3) and p_world_cam (3,); only the camera's chain of links is evaluated."""
     Rs, ps, _ = chain(robot, q)  # XLA prunes the links the camera does not depend on
-    R_link, p_link = Rs[robot.camera_link], ps[robot.camera_link]
-    return R_link @ robot.R_link_cam, R_link @ robot.p_link_cam + p_link
+    return camera_from_chain(robot, Rs, ps)
 
 
 def camera_pose(robot: Robot, q: jax.Array) -> jax.Array:

@@ -40,8 +40,7 @@ def frame_derivatives(robot: Robot, q: jax.Array, link: int | None = None):
     """
     Rs, ps, before_joint = fk.chain(robot, q)
     if link is None:
-        link_R, link_p = Rs[robot.camera_link], ps[robot.camera_link]
-        R, p = link_R @ robot.R_link_cam, link_R @ robot.p_link_cam + link_p
+        R, p = fk.camera_from_chain(robot, Rs, ps)
         link = robot.camera_link
     else:
         R, p = Rs[link], ps[link]
