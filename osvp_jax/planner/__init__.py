@@ -6,7 +6,7 @@
 """
 
 from osvp_jax.planner import ik, ordering, setcover, viewspace, visibility
-from osvp_jax.planner.global_planner import PlannerConfig, ViewPlan, plan_views
+from osvp_jax.planner.global_planner import PlannerConfig, ViewPlan, order_plan, plan_views, with_initial_view
 from osvp_jax.planner.ik import IKConfig, IKResult, IKWeights
 from osvp_jax.planner.ordering import held_karp, heuristic_path, shortest_open_path, sphere_avoiding_distances
 from osvp_jax.planner.prior import Prior, signed_distance
@@ -29,6 +29,7 @@ __all__ = [
     "held_karp",
     "heuristic_path",
     "ik",
+    "order_plan",
     "ordering",
     "plan_views",
     "reachable_candidates",
@@ -40,4 +41,5 @@ __all__ = [
     "viewspace",
     "visibility",
     "visibility_matrix",
+    "with_initial_view",
 ]

@@ -66,7 +66,7 @@ class ViewPlan:
         return len(self.T_world_cam)
 
 
-def _with_initial(robot: Robot, q_start: np.ndarray, cands: Candidates) -> Candidates:
+def with_initial_view(robot: Robot, q_start: np.ndarray, cands: Candidates) -> Candidates:
     T0 = np.asarray(robot.camera_pose(q_start), np.float64)[None]
     return Candidates(
         T_world_cam=np.concatenate([T0, cands.T_world_cam]),
@@ -93,7 +93,7 @@ def plan_views(
         vs = dataclasses.replace(vs, n_surface_views=0, n_sphere_views=max(vs.n_sphere_views, 16))
 
     t0 = time.perf_counter()
-    cands = _with_initial(robot, q_start, reachable_candidates(robot, prior, vs, weights))
+    cands = with_initial_view(robot, q_start, reachable_candidates(robot, prior, vs, weights))
     timings["view_space"] = time.perf_counter() - t0
     n_reach = len(cands) - 1
     if n_reach == 0:
@@ -118,16 +118,30 @@ def plan_views(
             messages.append(f"set cover ({cover.status}): {cover.message}")
     timings["set_cover"] = time.perf_counter() - t0
 
+    return order_plan(cands, A, selected, cover, prior, config, timings, messages, fallback)
+
+
+def order_plan(
+    cands: Candidates, A: sp.csr_matrix, selected, cover: CoverResult | None, prior: Prior, config: PlannerConfig,
+    timings: dict, messages: list, fallback: bool, first=(0,),
+) -> ViewPlan:
+    """Order the selected candidates (indices into `cands`, rows of A) into the shortest open path
+    that begins with the candidates `first` in that order (the current view: index 0), and assemble
+    the ViewPlan. Shared by `plan_views` and the baselines."""
     t0 = time.perf_counter()
-    selected = np.concatenate([[0], np.setdiff1d(selected, [0])]).astype(int)
+    first = [int(i) for i in first]
+    rest = np.setdiff1d(np.asarray(selected, int), first)
+    selected = np.concatenate([[first[-1]], rest]).astype(int)
     radius = config.obstacle_radius if config.obstacle_radius is not None else prior.radius
     D = sphere_avoiding_distances(cands.T_world_cam[selected, :3, 3], prior.center, radius)
     order, cost, exact = shortest_open_path(D, 0, config.exact_max)
     if not exact:
         messages.append(f"{len(selected)} views > exact_max={config.exact_max}: order by 2-opt/Or-opt heuristic")
+    for a, b in zip(first[:-1], first[1:]):
+        cost += float(np.linalg.norm(cands.T_world_cam[a, :3, 3] - cands.T_world_cam[b, :3, 3]))
     timings["order"] = time.perf_counter() - t0
 
-    idx = selected[order]
+    idx = np.concatenate([first[:-1], selected[order]]).astype(int)
     hits = np.asarray(A[idx].sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
     coverable = np.asarray(A.sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
     coverage = float(hits.sum() / coverable.sum()) if coverable.any() else 0.0
@@ -149,4 +163,4 @@ def plan_views(
     )
 
 
-__all__ = ["PlannerConfig", "ViewPlan", "plan_views"]
+__all__ = ["PlannerConfig", "ViewPlan", "order_plan", "plan_views", "with_initial_view"]

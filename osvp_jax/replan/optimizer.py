@@ -93,10 +93,18 @@ class StepInfo(NamedTuple):
     finite: jax.Array
 
 
-def gradient_descent(learning_rate: float = 1e-3) -> optax.GradientTransformation:
+def gradient_descent(learning_rate: float = 1e-3, max_norm: float | None = None) -> optax.GradientTransformation:
     """Eq. (11), q <- q - eta dE/dq, as optax.sgd with eta kept in the state (inject_hyperparams), so a
-    new eta (`init(..., learning_rate=...)`) does not recompile."""
-    return optax.inject_hyperparams(optax.sgd)(learning_rate=learning_rate)
+    new eta (`init(..., learning_rate=...)`) does not recompile. max_norm [rad / eta]: clip the
+    gradient's global norm first (optax.clip_by_global_norm), so that one step moves the path by at
+    most eta * max_norm even where a penalty is steep (a robot sphere deep below the table)."""
+    if max_norm is None:
+        return optax.inject_hyperparams(optax.sgd)(learning_rate=learning_rate)
+
+    def clipped_sgd(learning_rate, max_norm):
+        return optax.chain(optax.clip_by_global_norm(max_norm), optax.sgd(learning_rate))
+
+    return optax.inject_hyperparams(clipped_sgd)(learning_rate=learning_rate, max_norm=max_norm)
 
 
 DEFAULT_OPTIMIZER = gradient_descent()

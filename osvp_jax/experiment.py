@@ -1,0 +1,246 @@
+"""The experiment harness of Section V: a simulated work cell, a random initial view, one method run
+through the pipeline, and the metrics of Section V-A judged against the ground truth.
+
+    outcome = run_trial("toy_duck", "ours", seed=0, out_dir="runs/duck")
+    outcome.metrics["mde_m"], outcome.status, outcome.reason
+
+This is the only module (besides the metrics) that touches the ground truth, and it does so after the
+run, for the metrics; the pipeline sees the world through the `capture` callable alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+import traceback
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import kinematics
+from osvp_jax import metrics, world
+from osvp_jax.frames import Frame, Intrinsics
+from osvp_jax.pipeline import PerceptionError, PipelineConfig, PipelineResult, PlanningError, plan_ours, run_pipeline
+from osvp_jax.planner import Prior, ik
+from osvp_jax.planner.viewspace import ViewSpaceConfig, look_at_rotation, robot_collision_free
+
+METHODS = ("ours", "dm-osvp", "ma-scvp")
+METRIC_KEYS = ("path_length_m", "mde_m", "moe", "pdsa_per_m2", "chamfer_sq_m2", "chamfer_m", "coverage", "n_views",
+               "planning_s", "total_s", "d_star_m")  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialConfig:
+    """The experiment around the pipeline: the camera the simulator renders with, where the random
+    initial view may be, and the metrics' sample sizes."""
+
+    pipeline: PipelineConfig = PipelineConfig()
+    camera: world.CameraConfig = world.CameraConfig()
+    initial_distance: tuple[float, float] = (0.35, 0.5)  # [m] from the object's centre
+    initial_elevation_deg: tuple[float, float] = (20.0, 65.0)
+    initial_azimuth_deg: tuple[float, float] = (120.0, 240.0)  # 180: from the robot's side
+    n_surface_samples: int = 20_000  # true-surface samples for Chamfer and coverage
+    coverage_radius: float = 0.005  # [m]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrialOutcome:
+    """status 'ok' or 'failed' (reason says why); metrics has METRIC_KEYS (NaN where not measured);
+    result is the PipelineResult (None when the pipeline failed)."""
+
+    object: str
+    method: str
+    seed: int
+    status: str
+    reason: str
+    metrics: dict
+    result: PipelineResult | None
+
+    def row(self) -> dict:
+        return {"status": self.status, "reason": self.reason, **self.metrics}
+
+
+def _plan_fn(method: str):
+    if method == "ours":
+        return plan_ours, True
+    from osvp_jax import baselines
+
+    if method == "dm-osvp":
+        return baselines.plan_dm_osvp, False
+    if method == "ma-scvp":
+        return baselines.plan_ma_scvp, False
+    raise ValueError(f"unknown method {method!r}; choose one of {list(METHODS)}")
+
+
+def initial_configuration(scene, robot, seed: int, config: TrialConfig, n_draws: int = 32) -> np.ndarray:
+    """A random reachable initial view (the experimenter's choice, Sec. V): camera positions drawn
+    around the true object's centre (distance, elevation, azimuth in the config's ranges) looking at
+    it; the first draw whose IK converges within the limits without touching table or object."""
+    rng = np.random.default_rng(seed)
+    c = scene.object_center
+    dist = rng.uniform(*config.initial_distance, n_draws)
+    el = np.deg2rad(rng.uniform(*config.initial_elevation_deg, n_draws))
+    az = np.deg2rad(rng.uniform(*config.initial_azimuth_deg, n_draws))
+    eye = c + dist[:, None] * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=1)
+    R = look_at_rotation(eye, np.broadcast_to(c, eye.shape))
+    vs = ViewSpaceConfig()  # the same IK call shape as the planner's candidates: one compilation
+    seeds = ik.random_seeds(robot, jax.random.key(seed), vs.n_seeds)
+    dtype = robot.lower.dtype
+    res = ik.solve_seeds(robot, jnp.asarray(eye, dtype), jnp.asarray(R, dtype), seeds,
+                         jnp.zeros((n_draws, robot.n_dof), dtype), ik.IKWeights(), vs.ik)  # fmt: skip
+    q_all = np.asarray(res.q, np.float64)
+    obstacle = Prior.from_mesh(scene.object_mesh_world, n_points=500, seed=seed)
+    free = robot_collision_free(robot, q_all, obstacle, vs)
+    best, found = ik.pick_best(res, usable=free, q_ref=np.asarray(robot.home))
+    if not found.any():
+        raise PlanningError(f"no reachable initial view among {n_draws} random draws around the object at "
+                            f"{np.round(c, 3).tolist()} (is the object within the Panda's reach?)")  # fmt: skip
+    i = int(np.flatnonzero(found)[0])
+    return q_all[i, best[i]]
+
+
+class SimulatedCamera:
+    """capture(q, time) -> Frame from the simulator; keeps every frame's count of pixels on the object
+    (ground truth, for PDSA only; the pipeline never sees it)."""
+
+    def __init__(self, scene, intrinsics: Intrinsics, config: world.CameraConfig, seed: int):
+        self.scene, self.intrinsics, self.config = scene, intrinsics, config
+        self._rng = np.random.default_rng(seed)
+        self.object_pixels: list[int] = []
+        self.poses: list[np.ndarray] = []
+
+    def __call__(self, q, time: float) -> Frame:
+        key = int(self._rng.integers(2**31)) if self.config.is_noisy else None
+        frame, mask = world.render_with_mask(self.scene, np.asarray(q, np.float64), self.intrinsics,
+                                             config=self.config, key=key, time=time)  # fmt: skip
+        self.object_pixels.append(int(mask.sum()))
+        self.poses.append(np.asarray(frame.T_world_cam))
+        return frame
+
+
+def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: SimulatedCamera, config: TrialConfig,
+                    seed: int = 0) -> dict:  # fmt: skip
+    """Section V-A against the ground truth: L, MDE, MOE over all executed poses, PDSA over all frames,
+    Chamfer (squared [m^2] as in the paper, and mean distance [m]) of the reconstruction, coverage."""
+    d_star = config.pipeline.d_star
+    T = result.execution.T_world_cam
+    p = T[:, :3, 3]
+    samples, _ = gt.surface_samples(config.n_surface_samples, seed=seed)
+    if result.reconstruction is not None and len(result.reconstruction.faces):
+        import trimesh
+
+        recon_pts, _ = trimesh.sample.sample_surface(result.reconstruction, config.n_surface_samples, seed=seed)
+        chamfer_sq, chamfer_m = metrics.chamfer(recon_pts, samples)
+    else:
+        chamfer_sq = chamfer_m = math.nan
+    return {
+        "path_length_m": metrics.path_length(p),
+        "mde_m": metrics.mde(p, gt.sdf, d_star),
+        "moe": metrics.moe(T, gt.normals),
+        "pdsa_per_m2": metrics.pdsa(sum(camera.object_pixels), gt.area),
+        "chamfer_sq_m2": float(chamfer_sq),
+        "chamfer_m": float(chamfer_m),
+        "coverage": metrics.coverage(samples, result.cloud, config.coverage_radius),
+        "n_views": int(result.plan.n_views),
+        "planning_s": float(result.timings["planning_s"]),
+        "total_s": float(result.timings["total_s"]),
+        "d_star_m": float(d_star),
+    }
+
+
+def nan_metrics(config: TrialConfig) -> dict:
+    out = {k: math.nan for k in METRIC_KEYS}
+    out["d_star_m"] = float(config.pipeline.d_star)
+    return out
+
+
+def run_trial(
+    obj, method: str = "ours", seed: int = 0, out_dir=None, config: TrialConfig = TrialConfig(), *,
+    progress: Callable | None = None, plots: bool = True,
+) -> TrialOutcome:  # fmt: skip
+    """One trial: load the object (a name, a mesh file or a WorldObject), draw the initial view from
+    `seed`, run `method`, compute the metrics and, with out_dir, write metrics.json, trajectory.npz,
+    object_world.ply, reconstruction.ply and the plots. Expected failures (an object that does not
+    load or is out of reach, no prior, no path) give status 'failed' with the reason; the outputs
+    written so far stay."""
+    plan_fn, replan = _plan_fn(method)
+    name = getattr(obj, "name", str(obj))
+    out = None if out_dir is None else Path(out_dir)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    try:
+        scene = world.make_scene(obj)
+        if out is not None:
+            scene.object_mesh_world.export(out / "object_world.ply")
+        robot = scene.robot
+        q_start = initial_configuration(scene, robot, seed, config)
+        w, h = config.pipeline.image
+        camera = SimulatedCamera(scene, Intrinsics.realsense_d435(w, h), config.camera, seed)
+        result = run_pipeline(camera, robot, q_start, config.pipeline, jax.random.key(seed), method=method,
+                              plan_fn=plan_fn, replan=replan, progress=progress)  # fmt: skip
+    except (ValueError, PerceptionError, PlanningError) as err:
+        reason = f"{type(err).__name__}: {err}"
+        if out is not None:
+            (out / "error.txt").write_text(traceback.format_exc())
+            _write_json(out / "metrics.json", {**nan_metrics(config), "status": "failed", "reason": reason})
+        return TrialOutcome(name, method, seed, "failed", reason, nan_metrics(config), None)
+    gt = world.GroundTruth.from_scene(scene)
+    m = compute_metrics(result, gt, camera, config, seed)
+    if out is not None:
+        write_outputs(out, result, m, robot, gt, config, plots=plots)
+    del t0
+    return TrialOutcome(name, method, seed, "ok", "", m, result)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in data.items()}
+    path.write_text(json.dumps(clean, indent=2) + "\n")
+
+
+def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config: TrialConfig, plots: bool = True):
+    """metrics.json, trajectory.npz, reconstruction.ply (and the plots) into `out`."""
+    ex = result.execution
+    T_init = np.asarray(robot.camera_pose(ex.q_initial), np.float64)
+    np.savez_compressed(
+        out / "trajectory.npz", q=ex.q, T_world_cam=ex.T_world_cam, initial_T_world_cam=T_init,
+        initial_q=ex.q_initial, frame_index=ex.frame_index, frame_T_world_cam=ex.frame_T_world_cam,
+        frame_time=ex.frame_time, e_dist_model=ex.e_dist_model, e_orient_model=ex.e_orient_model,
+        views_T_world_cam=result.plan.T_world_cam,
+    )  # fmt: skip
+    if result.reconstruction is not None:
+        result.reconstruction.export(out / "reconstruction.ply")
+    _write_json(out / "metrics.json", {**m, "status": "ok", "reason": "", "method": result.method,
+                                       "timings_s": result.timings, "messages": list(result.messages)})  # fmt: skip
+    if plots:
+        write_plots(out, result, robot, gt, config)
+
+
+def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfig) -> list[Path]:
+    """camera_paths.png (initial beside executed, coloured by the true distance error) and errors.png."""
+    from osvp_jax import plots
+
+    d_star = config.pipeline.d_star
+    ex = result.execution
+    p_init = np.asarray(robot.camera_pose(ex.q_initial), np.float64)
+    p_exec = ex.T_world_cam
+    e_init = metrics.distance_errors(p_init[:, :3, 3], gt.sdf, d_star)
+    e_exec = metrics.distance_errors(p_exec[:, :3, 3], gt.sdf, d_star)
+    o_init = metrics.orientation_errors(p_init, gt.normals)
+    o_exec = metrics.orientation_errors(p_exec, gt.normals)
+    arc = lambda T: np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1))])  # noqa: E731
+    mesh = gt.mesh
+    return [
+        plots.plot_camera_paths(mesh.vertices, mesh.faces, p_init[:, :3, 3], e_init, p_exec[:, :3, 3], e_exec,
+                                out / "camera_paths.png", d_star=d_star, title=result.method),  # fmt: skip
+        plots.plot_error_curves(arc(p_init), e_init, o_init, arc(p_exec), e_exec, o_exec, out / "errors.png"),
+    ]
+
+
+__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "TrialConfig", "TrialOutcome", "compute_metrics",
+           "initial_configuration", "nan_metrics", "run_trial", "write_outputs", "write_plots"]  # fmt: skip

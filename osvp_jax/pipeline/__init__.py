@@ -1,0 +1,17 @@
+"""The end-to-end pipeline of Fig. 2 (Sections IV-A to IV-D): one frame -> prior -> views -> path ->
+windowed execution with online mapping and replanning. The world is read only through a
+`capture(q, time) -> Frame` callable; the ground truth is never used here.
+"""
+
+from osvp_jax.pipeline.blend import blend_weight, blend_weights, blended_sdf
+from osvp_jax.pipeline.config import ExecutionConfig, PerceptionConfig, PipelineConfig
+from osvp_jax.pipeline.execute import Capture, Execution, execute_path, padded_length
+from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_points, object_region, prior_from_map
+from osvp_jax.pipeline.run import PlanContext, PlanFn, PlanningError, PipelineResult, plan_ours, run_pipeline
+
+__all__ = [
+    "Capture", "Execution", "ExecutionConfig", "ObservedPoints", "PerceptionConfig", "PerceptionError",
+    "PipelineConfig", "PipelineResult", "PlanContext", "PlanFn", "PlanningError", "blend_weight", "blend_weights",
+    "blended_sdf", "execute_path", "object_points", "object_region", "padded_length", "plan_ours", "prior_from_map",
+    "run_pipeline",
+]  # fmt: skip

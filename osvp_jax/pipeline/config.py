@@ -1,0 +1,74 @@
+"""Settings of the end-to-end pipeline (Fig. 2 of the paper): one frozen dataclass per concern."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from osvp_jax.path import InterpolationConfig, JointPathConfig
+from osvp_jax.planner import PlannerConfig, ViewSpaceConfig
+from osvp_jax.replan import EnergyConfig, ReplanConfig
+from osvp_jax.sdf import MapConfig, cpu_preset
+
+
+@dataclasses.dataclass(frozen=True)
+class PerceptionConfig:
+    """How the planner finds the object in the first frame (no ground truth: the table plane is known
+    work-cell geometry, the robot's own spheres are known from its model)."""
+
+    table_height: float = 0.0  # [m] z of the table top
+    above_table: float = 0.004  # [m] points closer to the table are table
+    self_margin: float = 0.01  # [m] points within a robot sphere + this are the robot itself
+    cluster_radius: float = 0.015  # [m] neighbours closer than this belong to one cluster
+    region_margin: float = 0.04  # [m] added around the object's estimated box (the online map's region)
+    max_extent: float = 0.45  # [m] an object box larger than this is an error (not an object on the table)
+    observed_voxel: float = 0.008  # [m] observed points are kept one per voxel of this size
+    max_observed: int = 4096  # observed points passed to the replanner (static shape)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExecutionConfig:
+    """Windowed execution with online replanning (Sec. IV-D): before each chunk of `replan.stride`
+    waypoints is executed, `replan.iters_per_window` steps optimize the window of `replan.window`
+    waypoints that starts at it against the current map. A frame is captured at the first waypoint,
+    then whenever the camera has moved `capture_spacing` [m] or turned `capture_angle` [rad]."""
+
+    replan: ReplanConfig = ReplanConfig(
+        window=20, stride=10, iters_per_window=40, energy=EnergyConfig(sphere_queries=32, normal_gradient=False)
+    )
+    learning_rate: float = 1e-3  # eta of Eq. (11)
+    max_gradient_norm: float | None = 20.0  # clip |dE/dq| of a window step: at most eta * 20 rad per step
+    capture_spacing: float = 0.04  # [m]
+    capture_angle: float = 0.25  # [rad]
+    blend_sigma: float = 0.02  # [m] how fast the online map's weight falls off where it has not observed
+    speed: float = 0.1  # [m/s] camera speed along the path (frame time stamps only)
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Everything one run needs. `image` is (width, height) of the depth frames the planner asks for."""
+
+    d_star: float = 0.25  # [m] standoff, shared by the view space, the replanner and the metrics
+    image: tuple[int, int] = (160, 120)
+    sdf: MapConfig = dataclasses.field(default_factory=cpu_preset)
+    perception: PerceptionConfig = PerceptionConfig()
+    planner: PlannerConfig = PlannerConfig(
+        view_space=ViewSpaceConfig(n_surface_views=64, n_sphere_views=32), cover_time_limit=10.0
+    )
+    interpolation: InterpolationConfig = InterpolationConfig(spacing=0.01)
+    joint_path: JointPathConfig = JointPathConfig()
+    execution: ExecutionConfig = ExecutionConfig()
+    prior_voxel: float = 0.006  # [m] voxels of M_p for the planner's surface points
+    mesh_voxel: float = 0.004  # [m] marching-cubes voxels of the meshes
+    max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
+
+    def __post_init__(self):
+        if not self.d_star > 0:
+            raise ValueError(f"PipelineConfig.d_star must be > 0 m, got {self.d_star}")
+        w, h = self.image
+        if not (isinstance(w, int) and isinstance(h, int) and w >= 16 and h >= 12):
+            raise ValueError(f"PipelineConfig.image must be (width, height) ints >= (16, 12), got {self.image}")
+
+    def planner_config(self) -> PlannerConfig:
+        """The planner config with the view space's standoff set to d*."""
+        vs = dataclasses.replace(self.planner.view_space, standoff=self.d_star)
+        return dataclasses.replace(self.planner, view_space=vs)

@@ -1,0 +1,173 @@
+"""Windowed execution with online replanning (Sec. IV-D, the loop of Fig. 2).
+
+The camera moves along the joint path chunk by chunk (`replan.stride` waypoints). Before a chunk is
+executed, the window of `replan.window` waypoints that starts at it is optimized for
+`replan.iters_per_window` steps against the current SDF (the blend of M_c and M_p of
+`osvp_jax.pipeline.blend`); executed waypoints lie before the window and stay fixed, so the path
+stays continuous. While a chunk is executed, frames are captured (every `capture_spacing` metres or
+`capture_angle` radians) and update M_c and the observed points. `replan=False` runs the same loop
+without optimizing (the baselines).
+
+The world is read only through `capture(q, time) -> Frame`: a simulator or a real camera.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from typing import Callable
+
+import jax.numpy as jnp
+import numpy as np
+
+from kinematics.model import Robot
+from osvp_jax.frames import Frame
+from osvp_jax.pipeline.blend import blended_sdf
+from osvp_jax.pipeline.config import ExecutionConfig
+from osvp_jax.pipeline.perception import ObservedPoints
+from osvp_jax.replan import ReplanParams, gradient_descent, make_replanner
+from osvp_jax.sdf import OnlineMap
+
+Capture = Callable[[np.ndarray, float], Frame]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Execution:
+    """What was executed: q (M, 7) [rad] and T_world_cam (M, 4, 4) per waypoint; the path as planned
+    before any optimization q_initial (N, 7); the frames' waypoint indices, poses and times; the
+    errors the planner's own SDF predicted per executed waypoint (e_dist [m], e_orient) at the last
+    replanning before it; timings [s] and messages."""
+
+    q: np.ndarray
+    T_world_cam: np.ndarray
+    q_initial: np.ndarray
+    frame_index: np.ndarray
+    frame_T_world_cam: np.ndarray
+    frame_time: np.ndarray
+    e_dist_model: np.ndarray
+    e_orient_model: np.ndarray
+    timings: dict
+    messages: tuple[str, ...]
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_index)
+
+
+@functools.lru_cache(maxsize=8)
+def replanner_for(config, max_norm: float | None):
+    """One replanner (and so one set of compiled functions) per static config, shared by runs."""
+    return make_replanner(config, gradient_descent(1e-3, max_norm))
+
+
+def padded_length(n: int, window: int, stride: int) -> int:
+    """Path length after padding: every chunk start must begin a full window, and lengths come in
+    buckets of 256 waypoints so that paths of similar length share one compilation."""
+    last_start = ((n - 1) // stride) * stride
+    need = max(last_start + window, n)
+    return -(-need // 256) * 256
+
+
+def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def execute_path(
+    q_path: np.ndarray,
+    robot: Robot,
+    capture: Capture,
+    online_map: OnlineMap,
+    observed: ObservedPoints,
+    phi_prior,
+    config: ExecutionConfig,
+    *,
+    d_star: float,
+    table_height: float = 0.0,
+    replan: bool = True,
+    t0: float = 0.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> Execution:
+    """Execute q_path (N, 7) [rad] from its first waypoint (where the camera already is and whose frame
+    M_c has already seen). phi_prior: M_p as a pytree-callable SDF (the fallback of the blend)."""
+    q_path = np.asarray(q_path, np.float64)
+    n = len(q_path)
+    rc = config.replan
+    n_pad = padded_length(n, rc.window, rc.stride)
+    q_work = np.concatenate([q_path, np.repeat(q_path[-1:], n_pad - n, axis=0)])
+    region = online_map.region
+    params = ReplanParams(
+        d_star=d_star, table_height=table_height, bound_center=np.asarray(region.center, np.float32),
+        bound_radius=float(np.linalg.norm(region.half_extent)),
+    )  # fmt: skip
+    timings = {"replan": 0.0, "map_update": 0.0, "capture": 0.0}
+    messages: list[str] = []
+    e_dist = np.full(n, np.nan)
+    e_orient = np.full(n, np.nan)
+    rp = replanner_for(rc, config.max_gradient_norm) if replan else None
+    state = None
+    if replan:
+        state = rp.init(q_work, phi_prior, robot, params, learning_rate=config.learning_rate)
+
+    T_exec = np.asarray(robot.camera_pose(q_path[:1]), np.float64)
+    last_T = T_exec[0]
+    s_travel = 0.0
+    frames_i, frames_T, frames_t = [], [], []
+    executed = [q_path[0]]
+    poses = [T_exec[0]]
+    n_rejected = 0
+    for k, start in enumerate(range(0, n, rc.stride)):
+        if replan:
+            t_r = time.perf_counter()
+            sdf = blended_sdf(online_map.map.as_function(), phi_prior, observed.padded(), config.blend_sigma)
+            it = k * rc.iters_per_window
+            state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(it, jnp.int32),
+                                   start=jnp.asarray(start, jnp.int32))  # fmt: skip
+            try:
+                state = rp.run(state, sdf, robot, params, rc.iters_per_window)
+            except ValueError:
+                n_rejected += 1  # a non-finite step was not applied; the path keeps its last finite values
+                state = state._replace(n_rejected=state.n_rejected * 0)
+            q_new = np.asarray(state.q, np.float64)
+            q_new[:start] = q_work[:start]  # executed waypoints never move
+            q_work = q_new
+            ed, eo = rp.errors(q_work, sdf, robot, d_star)
+            stop = min(start + rc.stride, n)
+            e_dist[start:stop] = np.asarray(ed)[start:stop]
+            e_orient[start:stop] = np.asarray(eo)[start:stop]
+            timings["replan"] += time.perf_counter() - t_r
+        stop = min(start + rc.stride, n)
+        chunk = q_work[start:stop]
+        T_chunk = np.asarray(robot.camera_pose(chunk), np.float64)
+        for i, (q_i, T_i) in zip(range(start, stop), zip(chunk, T_chunk)):
+            if i > 0:
+                s_travel += float(np.linalg.norm(T_i[:3, 3] - poses[-1][:3, 3]))
+                executed.append(q_i)
+                poses.append(T_i)
+            moved = np.linalg.norm(T_i[:3, 3] - last_T[:3, 3]) >= config.capture_spacing
+            turned = _rotation_angle(last_T[:3, :3], T_i[:3, :3]) >= config.capture_angle
+            if i > 0 and (moved or turned or i == n - 1):
+                t_now = t0 + s_travel / config.speed
+                t_c = time.perf_counter()
+                frame = capture(q_i, t_now)
+                timings["capture"] += time.perf_counter() - t_c
+                t_m = time.perf_counter()
+                info = online_map.update(frame)
+                if info.used:
+                    observed.add(frame)
+                timings["map_update"] += time.perf_counter() - t_m
+                frames_i.append(i)
+                frames_T.append(np.asarray(frame.T_world_cam, np.float64))
+                frames_t.append(t_now)
+                last_T = T_i
+        if progress is not None:
+            progress(stop, n)
+    if n_rejected:
+        messages.append(f"{n_rejected} replanning windows had a non-finite step (not applied)")
+    return Execution(
+        q=np.asarray(executed), T_world_cam=np.asarray(poses), q_initial=q_path,
+        frame_index=np.asarray(frames_i, int), frame_T_world_cam=np.asarray(frames_T).reshape(-1, 4, 4),
+        frame_time=np.asarray(frames_t), e_dist_model=e_dist, e_orient_model=e_orient, timings=timings,
+        messages=tuple(messages),
+    )  # fmt: skip
