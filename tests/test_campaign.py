@@ -1,0 +1,209 @@
+"""The campaign runner: plan order, recording, resuming after interruptions, Table I, workers, objects."""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import re
+import statistics
+
+import pytest
+
+from osvp_jax import campaign
+from osvp_jax.campaign import COLUMNS, METRIC_KEYS, format_table, read_results, resolve_objects, run_campaign
+from tests.campaign_fakes import fake_trial, metrics_for
+from tests.conftest import shared_path
+
+OBJECTS, METHODS, TRIALS = ["a", "b"], ["ours", "dm-osvp", "ma-scvp"], 3
+PLAN = [(o, m, s) for o in OBJECTS for s in range(TRIALS) for m in METHODS]
+
+
+def run(out, fn=fake_trial, **kw):
+    return run_campaign(OBJECTS, METHODS, TRIALS, out, fn, progress=False, **kw)
+
+
+def data_lines(out):
+    lines = (out / "results.csv").read_text().splitlines()
+    assert lines[0] == ",".join(COLUMNS)
+    return sorted(lines[1:])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """One uninterrupted sequential campaign."""
+    out = tmp_path_factory.mktemp("reference")
+    return out, run(out)
+
+
+def test_uninterrupted_campaign_records_every_trial(reference):
+    out, result = reference
+    assert result.complete and result.n_run == len(PLAN) == 18 and result.n_skipped == 0
+    assert [campaign._key(r) for r in result.rows] == PLAN  # object, seed, method order
+    rows = {campaign._key(r): r for r in read_results(out / "results.csv")}
+    assert len(rows) == 18
+    # (seed 1, ma-scvp) failed as reported: NaN metrics, reason on one line
+    for o in OBJECTS:
+        r = rows[(o, "ma-scvp", 1)]
+        assert r["status"] == "failed" and r["reason"] == "no IK solution for view 3"
+        assert all(math.isnan(r[k]) for k in METRIC_KEYS)
+    # the trial that raised: failed, with the exception as reason and the traceback on disk
+    r = rows[("b", "dm-osvp", 2)]
+    assert r["status"] == "failed" and r["reason"] == "RuntimeError: boom"
+    error = (campaign.trial_dir_for(out, "b", "dm-osvp", 2) / "error.txt").read_text()
+    assert "Traceback" in error and "RuntimeError: boom" in error
+    # ok rows hold exactly what trial_fn returned (repr round-trips floats)
+    r = rows[("a", "ours", 2)]
+    assert r["status"] == "ok" and r["reason"] == ""
+    assert all(r[k] == v for k, v in metrics_for("a", "ours", 2).items())
+    assert (result.n_ok, result.n_failed) == (15, 3)
+
+
+def test_interrupted_and_torn_campaign_resumes_to_the_same_results(reference, tmp_path):
+    ref_out, _ = reference
+    stop = ("b", "ours", 1)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path, functools.partial(fake_trial, stop_at=stop))
+    rows = read_results(tmp_path / "results.csv")
+    # everything before the interrupted trial, in plan order: whole (object, seed) groups
+    assert [campaign._key(r) for r in rows] == PLAN[: PLAN.index(stop)]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["complete"] is False and summary["n_rows"] == len(rows)
+    # a kill in the middle of writing a row leaves a torn last line
+    with open(tmp_path / "results.csv", "a") as f:
+        f.write("b,ours,1,ok,0.12")
+    result = run(tmp_path)
+    assert result.complete and result.n_skipped == PLAN.index(stop) and result.n_run == len(PLAN) - PLAN.index(stop)
+    assert data_lines(tmp_path) == data_lines(ref_out)
+    assert (tmp_path / "table.md").read_text() == (ref_out / "table.md").read_text()
+    assert (tmp_path / "summary.json").read_text() == (ref_out / "summary.json").read_text()
+    # resuming a complete campaign runs nothing, failed trials included
+    again = run(tmp_path)
+    assert again.n_run == 0 and again.n_skipped == 18 and data_lines(tmp_path) == data_lines(ref_out)
+
+
+def test_retry_failed_replaces_the_failed_rows(reference, tmp_path):
+    ref_out, _ = reference
+    for name in ("results.csv",):
+        (tmp_path / name).write_bytes((ref_out / name).read_bytes())
+    result = run(tmp_path, functools.partial(fake_trial, fixed=True), retry_failed=True)
+    assert result.n_run == 3 and result.n_skipped == 15  # the three failed trials, rerun
+    rows = read_results(tmp_path / "results.csv")
+    assert len(rows) == 18 and len({campaign._key(r) for r in rows}) == 18
+    fixed = {campaign._key(r): r for r in rows}[("b", "dm-osvp", 2)]
+    assert fixed["status"] == "ok" and fixed["mde_m"] == metrics_for("b", "dm-osvp", 2)["mde_m"]
+    assert not (campaign.trial_dir_for(tmp_path, "b", "dm-osvp", 2) / "error.txt").exists()
+    assert result.n_failed == 2  # the reported failures fail again
+
+
+def _cell(table: str, section: str, method: str, column: int) -> str:
+    body = table.split(f"## {section}\n")[1]
+    line = next(l for l in body.splitlines() if l.startswith(f"| {method} |"))
+    return [c.strip() for c in line.strip("|").split("|")][column]
+
+
+def test_table_matches_an_independent_computation(reference):
+    out, result = reference
+    table = (out / "table.md").read_text()
+    assert table == format_table(list(result.rows), methods=METHODS, objects=OBJECTS)
+    assert "L̄ ± SD [m]" in table and "PDSA ± SD [1/m²]" in table and "CD ± SD [m²]" in table
+    # DM-OSVP, all objects: trial (b, 2) failed, 5 ok
+    ok = [metrics_for(o, "dm-osvp", s) for o in OBJECTS for s in range(TRIALS) if (o, s) != ("b", 2)]
+    assert _cell(table, "All objects", "DM-OSVP", 1) == "5 / 1"
+    mean, sd = statistics.fmean(m["mde_m"] for m in ok), statistics.stdev(m["mde_m"] for m in ok)
+    got = re.fullmatch(r"(\S+) ± (\S+)", _cell(table, "All objects", "DM-OSVP", 3))
+    assert float(got[1]) == pytest.approx(mean, rel=1e-3) and float(got[2]) == pytest.approx(sd, rel=1e-3)
+    # MA-SCVP on object a: seeds 0 and 2 ok
+    vals = [metrics_for("a", "ma-scvp", s)["pdsa_per_m2"] for s in (0, 2)]
+    got = re.fullmatch(r"(\S+) ± (\S+)", _cell(table, "Object: a", "MA-SCVP", 5))
+    assert _cell(table, "Object: a", "MA-SCVP", 1) == "2 / 1"
+    assert float(got[1]) == pytest.approx(statistics.fmean(vals), rel=1e-4)
+    assert float(got[2]) == pytest.approx(statistics.stdev(vals), rel=1e-4)
+    summary = json.loads((out / "summary.json").read_text())
+    stat = summary["per_object"]["a"]["ma-scvp"]["metrics"]["pdsa_per_m2"]
+    assert stat["n"] == 2 and stat["mean"] == pytest.approx(statistics.fmean(vals), rel=1e-12)
+    assert summary["overall"]["dm-osvp"]["failure_reasons"] == {"RuntimeError: boom": 1}
+    # one ok trial: SD undefined
+    single = [dict(r) for r in result.rows if (r["object"], r["method"], r["seed"]) == ("a", "ours", 0)]
+    assert f"{metrics_for('a', 'ours', 0)['moe']:#.4g} ± –" in format_table(single)
+
+
+def test_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match=r"unknown method.*'osvp'.*valid methods"):
+        run_campaign(["a"], ["ours", "osvp"], 1, tmp_path, fake_trial, progress=False)
+    with pytest.raises(ValueError, match="trials must be an integer >= 1"):
+        run_campaign(["a"], ["ours"], 0, tmp_path, fake_trial, progress=False)
+    with pytest.raises(ValueError, match="picklable"):
+        run_campaign(["a"], ["ours"], 1, tmp_path, lambda *a: {}, workers=2, progress=False)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "results.csv").write_text("object,method,seed,status,L\nx,ours,0,ok,1.0\n")
+    with pytest.raises(ValueError, match=r"results.csv has the columns .*left as it is"):
+        run_campaign(["a"], ["ours"], 1, other, fake_trial, progress=False)
+    assert (other / "results.csv").read_text() == "object,method,seed,status,L\nx,ours,0,ok,1.0\n"
+    # a malformed trial result is a failed trial, not a crash
+    result = run_campaign(["a"], ["ours"], 1, tmp_path / "bad", _no_metrics, progress=False)
+    assert result.rows[0]["status"] == "failed" and "without the metrics" in result.rows[0]["reason"]
+    # custom method names are accepted when declared valid
+    result = run_campaign(["a"], ["mine"], 1, tmp_path / "mine", _no_metrics, progress=False, valid_methods=["mine"])
+    assert result.n_planned == 1
+
+
+def _no_metrics(obj, method, seed, trial_dir):
+    return {"status": "ok", "reason": ""}
+
+
+def test_one_campaign_per_folder(tmp_path):
+    fcntl = pytest.importorskip("fcntl")
+    with open(tmp_path / ".campaign.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(RuntimeError, match="another campaign is running"):
+            run(tmp_path)
+
+
+def test_parallel_workers_share_gpus_and_match_sequential(reference, tmp_path, monkeypatch):
+    ref_out, _ = reference
+    for var in ("XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_MEM_FRACTION", "JAX_COMPILATION_CACHE_DIR"):
+        monkeypatch.delenv(var, raising=False)
+    # 3 workers on 2 "GPUs": worker i gets GPU devices[i % 2]; two share one, so memory is split
+    result = run(tmp_path, workers=3, devices=["3", "5"])
+    assert result.complete and result.n_run == 18
+    assert data_lines(tmp_path) == data_lines(ref_out)
+    assert (tmp_path / "table.md").read_text() == (ref_out / "table.md").read_text()
+    envs = [json.loads(p.read_text()) for p in (tmp_path / "trials").rglob("env.json")]
+    assert len(envs) == 18
+    for env in envs:
+        assert env["CUDA_VISIBLE_DEVICES"] == ["3", "5"][int(env["OSVP_CAMPAIGN_WORKER"]) % 2]
+        assert env["JAX_COMPILATION_CACHE_DIR"] == str((tmp_path / ".jax_cache").resolve())
+        assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+        assert float(env["XLA_PYTHON_CLIENT_MEM_FRACTION"]) == pytest.approx(0.45)
+    assert len({e["pid"] for e in envs}) >= 2  # several processes did the work
+
+
+def test_a_trial_that_kills_its_worker_fails_alone(reference, tmp_path):
+    ref_out, _ = reference
+    crash = ("a", "dm-osvp", 1)
+    result = run(tmp_path, functools.partial(fake_trial, crash_at=crash), workers=2, devices=[])
+    assert result.complete
+    rows = {campaign._key(r): r for r in result.rows}
+    assert rows[crash]["status"] == "failed" and "worker process died" in rows[crash]["reason"]
+    ref = {campaign._key(r): r for r in read_results(ref_out / "results.csv")}
+    for key in PLAN:
+        if key != crash:  # the innocent trials in flight beside it were rerun and are unaffected
+            assert campaign._format_line(rows[key]) == campaign._format_line(ref[key])
+
+
+def test_resolve_objects(tmp_path):
+    assert resolve_objects(" toy_duck, mug ,sphere") == ["toy_duck", "mug", "sphere"]
+    with pytest.raises(ValueError, match="empty name"):
+        resolve_objects("mug,,box")
+    with pytest.raises(ValueError, match="repeated"):
+        resolve_objects("mug,mug")
+    with pytest.raises(ValueError, match="no objects.json and no mesh files"):
+        resolve_objects(str(tmp_path))
+    for name in ("b.ply", "a.obj", "notes.txt"):
+        (tmp_path / name).write_text("")
+    assert resolve_objects(str(tmp_path)) == [str(tmp_path / "a.obj"), str(tmp_path / "b.ply")]
+    objects_dir = shared_path("objects")
+    expected = list(json.loads((objects_dir / "objects.json").read_text())["objects"])
+    assert resolve_objects(str(objects_dir)) == expected and "bunny" in expected
