@@ -685,44 +685,66 @@ def _run_parallel(todo, trial_fn, out_dir: Path, workers: int, devices, compile_
     queue = list(todo)  # trials not yet submitted, in plan order
     suspects: list = []  # trials in flight when a worker died: rerun alone
     running: dict[cf.Future, tuple] = {}
+    progress_since_restart, futile_restarts = False, 0
+
+    def take(fut: cf.Future, key, alone: bool, broken: list) -> None:
+        nonlocal progress_since_restart
+        err = fut.exception()
+        if err is None:
+            record(fut.result())
+            progress_since_restart = True
+        elif isinstance(err, cf.process.BrokenProcessPool):
+            broken.append((key, alone))
+        else:  # KeyboardInterrupt, SystemExit, ... raised in the worker: stop the campaign
+            raise err
+
     ok_exit = False
     try:
         while queue or suspects or running:
-            if not running and suspects:
-                key = suspects.pop(0)
-                running[_submit(pool, trial_fn, out_dir, key)] = (key, True)
-            while not suspects and queue and len(running) < workers:
-                key = queue.pop(0)
-                running[_submit(pool, trial_fn, out_dir, key)] = (key, False)
-            finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
-            broken = []
-            for fut in sorted(finished, key=lambda fu: list(running).index(fu)):
-                key, alone = running.pop(fut)
-                try:
-                    record(fut.result())
-                except cf.process.BrokenProcessPool:
-                    broken.append((key, alone))
+            broken: list = []
+            source = suspects
+            try:
+                if not running and suspects:
+                    key = suspects.pop(0)
+                    running[_submit(pool, trial_fn, out_dir, key)] = (key, True)
+                source = queue
+                while not suspects and queue and len(running) < workers:
+                    key = queue.pop(0)
+                    running[_submit(pool, trial_fn, out_dir, key)] = (key, False)
+            except (cf.process.BrokenProcessPool, OSError):  # the pool died before this submission
+                # (OSError: its wake-up pipe was closed already); submit the trial again to a new pool
+                source.insert(0, key)
+                broken.append(None)
+            if not broken:
+                finished, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                for fut in [f for f in running if f in finished]:
+                    take(fut, *running.pop(fut), broken)
             if broken:  # the whole pool is gone: its other futures end (soon) too
                 rest, _ = cf.wait(running)
-                for fut in sorted(rest, key=lambda fu: list(running).index(fu)):
-                    key, alone = running.pop(fut)
-                    if fut.exception() is None:
-                        record(fut.result())
-                    elif isinstance(fut.exception(), cf.process.BrokenProcessPool):
-                        broken.append((key, alone))
-                    else:
-                        raise fut.exception()
-                for key, alone in broken:
+                for fut in list(running):
+                    take(fut, *running.pop(fut), broken)
+                for item in broken:
+                    if item is None:
+                        continue
+                    key, alone = item
                     if alone:
                         o, m, s = key
-                        record(make_row(o, m, s, {"status": "failed", "reason": "the worker process died (crash, abort or out of memory) while running this trial"}))
+                        record(make_row(o, m, s, {"status": "failed", "reason": _DIED}))
+                        progress_since_restart = True
                     else:
                         suspects.append(key)
                 suspects.sort(key=todo.index)
+                futile_restarts = 0 if progress_since_restart else futile_restarts + 1
+                if futile_restarts >= 3:
+                    raise RuntimeError("the campaign's worker processes keep dying before they finish any trial")
+                progress_since_restart = False
                 pool.restart()
         ok_exit = True
     finally:
         pool.close(wait=ok_exit)
+
+
+_DIED = "the worker process died (crash, abort or out of memory) while running this trial"
 
 
 def _submit(pool: _Pool, trial_fn, out_dir: Path, key) -> cf.Future:

@@ -9,6 +9,7 @@ import hashlib
 import json
 import os
 import random
+import time
 from pathlib import Path
 
 from osvp_jax.campaign import METRIC_KEYS
@@ -20,10 +21,13 @@ def metrics_for(obj: str, method: str, seed: int) -> dict:
     return {k: rng.uniform(0.0, 2.0) * (1e7 if k == "pdsa_per_m2" else 1.0) for k in METRIC_KEYS}
 
 
-def fake_trial(obj: str, method: str, seed: int, trial_dir: Path, *, fixed: bool = False, stop_at=None, crash_at=None) -> dict:
+def fake_trial(
+    obj: str, method: str, seed: int, trial_dir: Path, *, fixed: bool = False, stop_at=None, crash_at=None, sleep_s: float = 0.0
+) -> dict:
     """ok for most trials; (seed 1, ma-scvp) reports a failure; (object "b", seed 2, dm-osvp) raises
     unless `fixed`; KeyboardInterrupt at the trial `stop_at`; the process exits at `crash_at`."""
     key = (obj, method, seed)
+    time.sleep(sleep_s)
     if stop_at is not None and key == tuple(stop_at):
         raise KeyboardInterrupt
     if crash_at is not None and key == tuple(crash_at):

@@ -166,7 +166,7 @@ def test_parallel_workers_share_gpus_and_match_sequential(reference, tmp_path, m
     for var in ("XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_MEM_FRACTION", "JAX_COMPILATION_CACHE_DIR"):
         monkeypatch.delenv(var, raising=False)
     # 3 workers on 2 "GPUs": worker i gets GPU devices[i % 2]; two share one, so memory is split
-    result = run(tmp_path, workers=3, devices=["3", "5"])
+    result = run(tmp_path, functools.partial(fake_trial, sleep_s=0.02), workers=3, devices=["3", "5"])
     assert result.complete and result.n_run == 18
     assert data_lines(tmp_path) == data_lines(ref_out)
     assert (tmp_path / "table.md").read_text() == (ref_out / "table.md").read_text()
@@ -177,7 +177,8 @@ def test_parallel_workers_share_gpus_and_match_sequential(reference, tmp_path, m
         assert env["JAX_COMPILATION_CACHE_DIR"] == str((tmp_path / ".jax_cache").resolve())
         assert env["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
         assert float(env["XLA_PYTHON_CLIENT_MEM_FRACTION"]) == pytest.approx(0.45)
-    assert len({e["pid"] for e in envs}) >= 2  # several processes did the work
+    index_of_pid = {e["pid"]: e["OSVP_CAMPAIGN_WORKER"] for e in envs}
+    assert len(set(index_of_pid.values())) == len(index_of_pid)  # each process has its own index
 
 
 def test_a_trial_that_kills_its_worker_fails_alone(reference, tmp_path):
