@@ -208,3 +208,24 @@ def test_resolve_objects(tmp_path):
     objects_dir = shared_path("objects")
     expected = list(json.loads((objects_dir / "objects.json").read_text())["objects"])
     assert resolve_objects(str(objects_dir)) == expected and "bunny" in expected
+
+
+def test_parallel_campaign_interrupted_then_resumed(reference, tmp_path):
+    ref_out, _ = reference
+    stop = ("a", "ma-scvp", 2)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path, functools.partial(fake_trial, stop_at=stop), workers=2, devices=[])
+    rows = read_results(tmp_path / "results.csv")
+    assert 0 < len(rows) < len(PLAN) and stop not in {campaign._key(r) for r in rows}
+    # trials run in plan order, two at a time: all before the stop are done but one that was in flight
+    assert len(set(PLAN[: PLAN.index(stop)]) - {campaign._key(r) for r in rows}) <= 1
+    result = run(tmp_path, workers=2, devices=[])
+    assert result.complete and result.n_skipped == len(rows)
+    assert data_lines(tmp_path) == data_lines(ref_out)
+    assert (tmp_path / "table.md").read_text() == (ref_out / "table.md").read_text()
+
+
+def test_progress_bar(tmp_path, capsys):
+    run_campaign(["a"], ["ours", "ma-scvp"], 2, tmp_path, fake_trial, progress=True)
+    err = capsys.readouterr().err
+    assert "4/4" in err and "failed=1" in err

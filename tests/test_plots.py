@@ -64,7 +64,7 @@ def test_large_mesh_is_simplified_without_holes():
     v, f = plots.simplify_mesh(sphere.vertices, sphere.faces, 3000)
     assert 1000 < len(f) <= 3000  # the finest grid within the budget, not a much coarser one
     coarse = trimesh.Trimesh(v, f, process=False)
-    assert coarse.area == pytest.approx(4 * np.pi * r**2, rel=0.08)  # the whole surface is still there
+    assert coarse.area == pytest.approx(4 * np.pi * r**2, rel=0.03)  # the whole surface is still there
     radii = np.linalg.norm(v, axis=1)
     assert radii.max() <= r * (1 + 1e-12) and radii.min() > 0.95 * r  # cluster means lie just inside
     assert len(coarse.faces) == len(np.unique(np.sort(f, axis=1), axis=0))  # no repeated faces
