@@ -48,6 +48,7 @@ import io
 import json
 import math
 import multiprocessing
+import operator
 import os
 import pickle
 import re
@@ -439,7 +440,7 @@ def detect_gpus() -> list[str]:
         out = subprocess.run([exe, "-L"], capture_output=True, text=True, timeout=20, check=False).stdout
     except (OSError, subprocess.SubprocessError):
         return []
-    return [str(i) for i, line in enumerate(l for l in out.splitlines() if l.startswith("GPU "))]
+    return [str(i) for i in range(sum(line.startswith("GPU ") for line in out.splitlines()))]
 
 
 def _worker_init(counter, devices: tuple[str, ...], cache_dir: str | None, mem_fraction: float | None) -> None:
@@ -507,7 +508,7 @@ class _Pool:
 # The campaign
 
 
-def _check_plan(objects, methods, trials, seeds, valid_methods, workers) -> tuple[list[str], list[str], list[int]]:
+def _check_plan(objects, methods, trials, seeds, valid_methods, workers) -> tuple[list[str], list[str], list[int], int]:
     objects, methods = list(objects), list(methods)
     if not objects or not all(isinstance(o, str) and o.strip() and "\n" not in o for o in objects):
         raise ValueError(f"objects must be a non-empty list of non-empty names, got {objects!r}")
@@ -520,21 +521,35 @@ def _check_plan(objects, methods, trials, seeds, valid_methods, workers) -> tupl
         raise ValueError(f"unknown method(s) {unknown}; valid methods: {list(valid_methods)}")
     if len(set(methods)) != len(methods):
         raise ValueError(f"methods has repeated names: {methods}")
-    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+    n_trials = _integer(trials)
+    if n_trials is None or n_trials < 1:
         raise ValueError(f"trials must be an integer >= 1, got {trials!r}")
+    trials = n_trials
     if seeds is None:
         seeds = list(range(trials))
     else:
-        seeds = list(seeds)
+        given = list(seeds)
+        seeds = [_integer(s) for s in given]
         if len(seeds) != trials:
             raise ValueError(f"seeds must give one seed per trial ({trials}), got {len(seeds)}")
-        if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
-            raise ValueError(f"seeds must be non-negative integers, got {seeds!r}")
+        if any(s is None or s < 0 for s in seeds):
+            raise ValueError(f"seeds must be non-negative integers, got {given!r}")
         if len(set(seeds)) != len(seeds):
             raise ValueError(f"seeds has repeated values: {seeds}")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    n_workers = _integer(workers)
+    if n_workers is None or n_workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-    return objects, methods, seeds
+    return objects, methods, seeds, n_workers
+
+
+def _integer(x) -> int | None:
+    """x as a Python int if it is an integer (Python or NumPy, not bool), else None."""
+    if isinstance(x, bool):
+        return None
+    try:
+        return operator.index(x)
+    except TypeError:
+        return None
 
 
 @contextlib.contextmanager
@@ -591,7 +606,7 @@ def run_campaign(
     KeyboardInterrupt (and other BaseExceptions) stop the campaign after writing the table of what
     is done; the rows of finished trials are kept.
     """
-    objects, methods, seeds = _check_plan(objects, methods, trials, seeds, tuple(valid_methods), workers)
+    objects, methods, seeds, workers = _check_plan(objects, methods, trials, seeds, tuple(valid_methods), workers)
     if workers > 1:
         try:
             pickle.dumps(trial_fn)
@@ -762,7 +777,7 @@ class _NoBar:
 
 class _Bar:
     def __init__(self, total: int, initial: int, failed: int):
-        from tqdm.auto import tqdm
+        from tqdm import tqdm
 
         self._failed = failed
         self._bar = tqdm(total=total, initial=initial, desc="campaign", unit="trial", dynamic_ncols=True)

@@ -8,6 +8,7 @@ import math
 import re
 import statistics
 
+import numpy as np
 import pytest
 
 from osvp_jax import campaign
@@ -133,6 +134,16 @@ def test_clear_errors(tmp_path):
         run_campaign(["a"], ["ours", "osvp"], 1, tmp_path, fake_trial, progress=False)
     with pytest.raises(ValueError, match="trials must be an integer >= 1"):
         run_campaign(["a"], ["ours"], 0, tmp_path, fake_trial, progress=False)
+    with pytest.raises(ValueError, match="trials must be an integer >= 1, got 2.5"):
+        run_campaign(["a"], ["ours"], 2.5, tmp_path, fake_trial, progress=False)
+    with pytest.raises(ValueError, match=r"seeds must give one seed per trial \(2\), got 3"):
+        run_campaign(["a"], ["ours"], 2, tmp_path, fake_trial, seeds=[4, 5, 6], progress=False)
+    with pytest.raises(ValueError, match="seeds has repeated values"):
+        run_campaign(["a"], ["ours"], 2, tmp_path, fake_trial, seeds=[4, 4], progress=False)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        run_campaign(["a"], ["ours"], 1, tmp_path, fake_trial, workers=0, progress=False)
+    with pytest.raises(ValueError, match="objects has repeated names"):
+        run_campaign(["a", "a"], ["ours"], 1, tmp_path, fake_trial, progress=False)
     with pytest.raises(ValueError, match="picklable"):
         run_campaign(["a"], ["ours"], 1, tmp_path, lambda *a: {}, workers=2, progress=False)
     other = tmp_path / "other"
@@ -144,6 +155,16 @@ def test_clear_errors(tmp_path):
     # a malformed trial result is a failed trial, not a crash
     result = run_campaign(["a"], ["ours"], 1, tmp_path / "bad", _no_metrics, progress=False)
     assert result.rows[0]["status"] == "failed" and "without the metrics" in result.rows[0]["reason"]
+    # explicit seeds (NumPy integers too) name the trials; odd object names get safe folders
+    result = run_campaign(["a/b c.obj"], ["ours"], 2, tmp_path / "seeds", fake_trial, seeds=np.array([7, 3]), progress=False)
+    assert [r["seed"] for r in result.rows] == [7, 3] and result.n_ok == 2
+    tdir = campaign.trial_dir_for(tmp_path / "seeds", "a/b c.obj", "ours", 7)
+    assert tdir.parent.parent.name.startswith("b_c.obj-") and (tdir / "env.json").is_file()
+    # a torn header (killed while creating the file) is rewritten
+    (tmp_path / "torn").mkdir()
+    (tmp_path / "torn" / "results.csv").write_text("object,meth")
+    assert run_campaign(["a"], ["ours"], 1, tmp_path / "torn", fake_trial, progress=False).n_run == 1
+    assert (tmp_path / "torn" / "results.csv").read_text().splitlines()[0] == ",".join(COLUMNS)
     # custom method names are accepted when declared valid
     result = run_campaign(["a"], ["mine"], 1, tmp_path / "mine", _no_metrics, progress=False, valid_methods=["mine"])
     assert result.n_planned == 1
@@ -229,3 +250,18 @@ def test_progress_bar(tmp_path, capsys):
     run_campaign(["a"], ["ours", "ma-scvp"], 2, tmp_path, fake_trial, progress=True)
     err = capsys.readouterr().err
     assert "4/4" in err and "failed=1" in err
+
+
+def test_detect_gpus_without_jax(tmp_path, monkeypatch):
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0,2")
+    assert campaign.detect_gpus() == ["0", "2"]
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
+    assert campaign.detect_gpus() == []
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES")
+    fake = tmp_path / "nvidia-smi"
+    fake.write_text("#!/bin/sh\necho 'GPU 0: NVIDIA H100 (UUID: GPU-1)'\necho 'GPU 1: NVIDIA H100 (UUID: GPU-2)'\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", str(tmp_path))
+    assert campaign.detect_gpus() == ["0", "1"]
+    monkeypatch.setenv("PATH", str(tmp_path / "nowhere"))
+    assert campaign.detect_gpus() == []
