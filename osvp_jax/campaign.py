@@ -664,7 +664,7 @@ def run_campaign(
                 if workers == 1:
                     for o, m, s in todo:
                         record(_execute(trial_fn, o, m, s, str(trial_dir_for(out_dir, o, m, s))))
-                else:
+                elif todo:
                     _run_parallel(todo, trial_fn, out_dir, workers, devices, compile_cache_dir, record)
             completed = True
         finally:
