@@ -16,6 +16,15 @@ into the shortest path, and reshapes that path online as the camera learns the r
 
 EPILOG = """\
 examples:
+  osvp-jax run                        inspect the built-in toy duck with our planner, outputs in osvp_run/
+  osvp-jax run --object mug --method dm-osvp --seed 3 --out runs/mug_dm
+                                      the same harness with the DM-OSVP baseline's views
+  osvp-jax run --mesh part.stl --size 0.15
+                                      any mesh file trimesh reads, scaled to 0.15 m
+  osvp-jax bench --objects toy_duck,mug --trials 3 --out bench/
+                                      objects x initial views x methods -> results.csv, table.md
+  osvp-jax bench --objects ../shared/objects --trials 10 --workers 4 --out table1/
+                                      Table I on the benchmark objects (resumes where it stopped)
   osvp-jax robot                      the Panda's joint limits, camera pose and manipulability at home
   osvp-jax robot --q 0 0 0 -1.6 0 1.6 0.8 --json
                                       the same at another configuration, as JSON
@@ -74,6 +83,119 @@ def cmd_robot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stage_printer(quiet: bool):
+    """progress(stage, done, total) for run_trial: a line per stage, a tqdm bar while executing."""
+    import time
+
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    state = {"bar": None, "stage": None}
+
+    def progress(stage, done=None, total=None):
+        if quiet:
+            return
+        if stage != state["stage"]:
+            if state["bar"] is not None:
+                state["bar"].close()
+                state["bar"] = None
+            state["stage"] = stage
+            if total is None:
+                print(f"[{time.perf_counter() - t0:6.1f} s] {stage}", file=sys.stderr, flush=True)
+        if total is not None:
+            if state["bar"] is None:
+                state["bar"] = tqdm(total=total, desc=f"[{time.perf_counter() - t0:6.1f} s] {stage}", unit="wp",
+                                    file=sys.stderr, leave=True)  # fmt: skip
+            state["bar"].update(done - state["bar"].n)
+
+    return progress
+
+
+def _trial_config(args):
+    import dataclasses
+
+    from osvp_jax.experiment import TrialConfig
+    from osvp_jax.pipeline import PipelineConfig
+
+    w, h = args.image
+    return TrialConfig(pipeline=dataclasses.replace(PipelineConfig(), image=(w, h), d_star=args.d_star))
+
+
+def _image(text: str):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 160x120, got {text!r}") from None
+    if w < 16 or h < 12:
+        raise argparse.ArgumentTypeError(f"image {w}x{h} is too small (at least 16x12)")
+    return w, h
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from osvp_jax import experiment, world
+
+    obj = args.object
+    if args.mesh is not None:
+        if not Path(args.mesh).is_file():
+            print(f"osvp-jax run: --mesh {args.mesh}: no such file", file=sys.stderr)
+            return 2
+        try:
+            obj = world.load_object(args.mesh, size_m=args.size)
+        except ValueError as err:
+            print(f"osvp-jax run: --mesh {args.mesh}: {err}", file=sys.stderr)
+            return 2
+    elif args.size is not None:
+        obj = world.load_object(obj, size_m=args.size)
+    out = Path(args.out)
+    progress = _stage_printer(args.quiet)
+    outcome = experiment.run_trial(obj, args.method, args.seed, out, _trial_config(args), progress=progress,
+                                   plots=not args.no_plots)  # fmt: skip
+    progress("done")
+    if outcome.status != "ok":
+        print(f"osvp-jax run: the trial failed: {outcome.reason}", file=sys.stderr)
+        print(f"(details in {out / 'error.txt'})", file=sys.stderr)
+        return 1
+    m = outcome.metrics
+    print(f"{outcome.object} / {args.method} / seed {args.seed}: {m['n_views']} views, path {m['path_length_m']:.2f} m, "
+          f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
+          f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, {m['total_s']:.0f} s")  # fmt: skip
+    print(f"outputs in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import functools
+    import os
+    from pathlib import Path
+
+    from osvp_jax import campaign, experiment
+
+    try:
+        objects = campaign.resolve_objects(args.objects)
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        if Path(args.objects).is_dir() and (Path(args.objects) / "objects.json").is_file():
+            os.environ["OSVP_JAX_OBJECTS"] = str(Path(args.objects).resolve())  # workers inherit it
+        trial_fn = functools.partial(experiment.campaign_trial, config=_trial_config(args))
+        result = campaign.run_campaign(objects, methods, args.trials, args.out, trial_fn, workers=args.workers,
+                                       progress=not args.quiet, retry_failed=args.retry_failed)  # fmt: skip
+    except ValueError as err:
+        print(f"osvp-jax bench: {err}", file=sys.stderr)
+        return 2
+    print(Path(result.table_md).read_text())
+    print(f"{result.n_ok} ok, {result.n_failed} failed ({result.n_run} run now, {result.n_skipped} done before); "
+          f"results in {result.results_csv}")  # fmt: skip
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="osvp-jax",
@@ -95,6 +217,52 @@ def build_parser() -> argparse.ArgumentParser:
     robot.add_argument("--q", type=float, nargs=7, metavar="Q", help="joint angles q1..q7 [rad] (default: home)")
     robot.add_argument("--json", action="store_true", help="print JSON instead of a table")
     robot.set_defaults(func=cmd_robot)
+
+    from osvp_jax.experiment import METHODS
+
+    run = sub.add_parser(
+        "run",
+        help="inspect one object end to end (Fig. 2) and write metrics, trajectory, meshes and plots",
+        description="Simulate the Panda and its eye-in-hand camera in front of an object: take a random initial "
+        "view (--seed), predict the object's SDF from that one frame, plan the fewest views that cover it, order "
+        "them, follow the path while learning the real surface online and replanning every window so the camera "
+        "keeps --d-star from the surface and looks along its normal. Writes DIR/metrics.json, trajectory.npz, "
+        "object_world.ply, reconstruction.ply, camera_paths.png and errors.png.",
+    )
+    what = run.add_mutually_exclusive_group()
+    what.add_argument("--object", default="toy_duck", metavar="NAME",
+                      help="a built-in object (toy_duck, potted_plant, mug, sphere, box) or a name of "
+                      "../shared/objects/objects.json (default: toy_duck)")  # fmt: skip
+    what.add_argument("--mesh", metavar="FILE", help="a mesh file (any format trimesh reads), up axis +z, in metres")
+    run.add_argument("--size", type=_positive_float, metavar="M", help="scale the object's longest extent to M metres")
+    run.add_argument("--method", choices=METHODS, default="ours", help="view planner (default: ours)")
+    run.add_argument("--seed", type=int, default=0, help="initial view and all randomness (default: 0)")
+    run.add_argument("--out", default="osvp_run", metavar="DIR", help="output folder (default: osvp_run)")
+    run.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
+    run.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
+    run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    run.add_argument("--quiet", action="store_true", help="no progress output")
+    run.set_defaults(func=cmd_run)
+
+    bench = sub.add_parser(
+        "bench",
+        help="run objects x initial views x methods, resumably, into results.csv and a Table I",
+        description="Run every method on every object from --trials random initial views (seed i = trial i, the "
+        "same for every method). Finished trials are appended to DIR/results.csv at once; run the same command "
+        "again to resume after an interruption. Writes DIR/table.md (mean and SD per metric and method, like the "
+        "paper's Table I) and DIR/summary.json; each trial's outputs are under DIR/trials/.",
+    )
+    bench.add_argument("--objects", default="toy_duck,mug,potted_plant", metavar="NAMES|DIR",
+                       help="comma-separated object names, or a folder (its objects.json, else its mesh files)")  # fmt: skip
+    bench.add_argument("--trials", type=int, default=3, metavar="N", help="initial views per object (default: 3)")
+    bench.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated (default: {','.join(METHODS)})")
+    bench.add_argument("--out", default="osvp_bench", metavar="DIR", help="output folder (default: osvp_bench)")
+    bench.add_argument("--workers", type=int, default=1, metavar="N", help="trials run in parallel processes")
+    bench.add_argument("--retry-failed", action="store_true", help="rerun the trials recorded as failed")
+    bench.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
+    bench.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
+    bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.set_defaults(func=cmd_bench)
     return parser
 
 

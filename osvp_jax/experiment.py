@@ -29,9 +29,7 @@ from osvp_jax.pipeline import PerceptionError, PipelineConfig, PipelineResult, P
 from osvp_jax.planner import Prior, ik
 from osvp_jax.planner.viewspace import ViewSpaceConfig, look_at_rotation, robot_collision_free
 
-METHODS = ("ours", "dm-osvp", "ma-scvp")
-METRIC_KEYS = ("path_length_m", "mde_m", "moe", "pdsa_per_m2", "chamfer_sq_m2", "chamfer_m", "coverage", "n_views",
-               "planning_s", "total_s", "d_star_m")  # fmt: skip
+from osvp_jax.campaign import METRIC_KEYS, VALID_METHODS as METHODS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,6 +196,11 @@ def run_trial(
     return TrialOutcome(name, method, seed, "ok", "", m, result)
 
 
+def campaign_trial(obj: str, method: str, seed: int, trial_dir, config: TrialConfig = TrialConfig()) -> dict:
+    """The trial function of `osvp_jax.campaign.run_campaign`: run_trial writing into trial_dir, as a row."""
+    return run_trial(obj, method, seed, trial_dir, config, plots=False).row()
+
+
 def _write_json(path: Path, data: dict) -> None:
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in data.items()}
     path.write_text(json.dumps(clean, indent=2) + "\n")
@@ -242,5 +245,5 @@ def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfi
     ]
 
 
-__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "TrialConfig", "TrialOutcome", "compute_metrics",
+__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "campaign_trial", "TrialConfig", "TrialOutcome", "compute_metrics",
            "initial_configuration", "nan_metrics", "run_trial", "write_outputs", "write_plots"]  # fmt: skip

@@ -37,7 +37,7 @@ class ExecutionConfig:
     )
     learning_rate: float = 1e-3  # eta of Eq. (11)
     max_gradient_norm: float | None = 20.0  # clip |dE/dq| of a window step: at most eta * 20 rad per step
-    capture_spacing: float = 0.04  # [m]
+    capture_spacing: float = 0.06  # [m]
     capture_angle: float = 0.25  # [rad]
     blend_sigma: float = 0.02  # [m] how fast the online map's weight falls off where it has not observed
     speed: float = 0.1  # [m/s] camera speed along the path (frame time stamps only)
