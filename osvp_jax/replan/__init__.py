@@ -7,7 +7,7 @@ vmappable over a batch of paths. The SDF phi: (N, 3) -> (N,) is an argument: ana
 (`analytic_sdf`), a mesh SDF or a network (`jax.tree_util.Partial(apply_fn, params)`).
 """
 
-from osvp_jax.replan import analytic_sdf, energies, optimizer, window
+from osvp_jax.replan import analytic_sdf, energies, optimizer, sharding, window
 from osvp_jax.replan.analytic_sdf import as_sdf
 from osvp_jax.replan.energies import (
     TERMS,
@@ -33,10 +33,12 @@ from osvp_jax.replan.optimizer import (
     path_errors,
     window_gradient,
 )
+from osvp_jax.replan.sharding import ShardedState, batch_mesh, run_sharded, shard_state, step_sharded, unshard
 
 __all__ = [
     "TERMS", "Context", "EnergyConfig", "GrooveParams", "ReplanConfig", "ReplanParams", "ReplanState", "Replanner",
-    "StepInfo", "SwampParams", "Weights", "Window", "analytic_sdf", "as_sdf", "camera_errors", "check_sdf",
-    "energies", "gradient_descent", "groove_derivative", "groove_fn", "make_replanner", "named_energy",
-    "optimizer", "path_errors", "swamp", "total_energy", "window", "window_gradient",
+    "ShardedState", "StepInfo", "SwampParams", "Weights", "Window", "analytic_sdf", "as_sdf", "batch_mesh",
+    "camera_errors", "check_sdf", "energies", "gradient_descent", "groove_derivative", "groove_fn",
+    "make_replanner", "named_energy", "optimizer", "path_errors", "run_sharded", "shard_state", "sharding",
+    "step_sharded", "swamp", "total_energy", "unshard", "window", "window_gradient",
 ]
