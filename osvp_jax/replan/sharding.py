@@ -97,7 +97,9 @@ def shard_state(state: ReplanState, mesh: Mesh | None = None) -> ShardedState:
     n_real = int(state.q.shape[0])
     for leaf in jax.tree_util.tree_leaves(state):
         if jnp.ndim(leaf) == 0 or jnp.shape(leaf)[0] != n_real:
-            raise ValueError(f"every leaf of state must have the batch size {n_real} as leading axis, got {jnp.shape(leaf)}")
+            raise ValueError(
+                f"every leaf of state must have the batch size {n_real} as leading axis, got {jnp.shape(leaf)}"
+            )
     n_dev = mesh.devices.size
     n_pad = -n_real % n_dev
 
@@ -150,7 +152,9 @@ def _replicated(mesh: Mesh, tree):
     return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
 
 
-def step_sharded(replanner: Replanner, state: ShardedState, sdf, robot: Robot, params: ReplanParams = ReplanParams()):
+def step_sharded(
+    replanner: Replanner, state: ShardedState, sdf, robot: Robot, params: ReplanParams = ReplanParams()
+) -> tuple[ShardedState, StepInfo]:
     """One window step on every trajectory of a ShardedState, each device on its own rows.
     Returns (ShardedState, StepInfo of the n_real real trajectories, on one device)."""
     _check_call(replanner, state)
@@ -161,7 +165,12 @@ def step_sharded(replanner: Replanner, state: ShardedState, sdf, robot: Robot, p
 
 
 def run_sharded(
-    replanner: Replanner, state: ShardedState, sdf, robot: Robot, params: ReplanParams = ReplanParams(), n_steps: int = 1
+    replanner: Replanner,
+    state: ShardedState,
+    sdf,
+    robot: Robot,
+    params: ReplanParams = ReplanParams(),
+    n_steps: int = 1,
 ) -> ShardedState:
     """`replanner.run_batched` (n_steps window steps in one compiled loop; n_steps traced) on a
     ShardedState; raises ValueError, as run_batched does, if a step of a real trajectory was rejected
