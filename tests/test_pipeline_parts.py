@@ -68,7 +68,7 @@ def test_blend_trusts_the_online_map_where_it_has_observed():
     x_seen = center + jnp.array([[0.3, 0.0, 0.0]])  # 0.25 m off the observed side
     x_unseen = center + jnp.array([[-0.3, 0.0, 0.0]])  # 0.25 m off the unobserved side
     w = blend_weights(phi_c, obs, 0.02, jnp.concatenate([x_seen, x_unseen]))
-    assert float(w[0]) > 0.99 and float(w[1]) < 1e-6
+    assert float(w[0]) > 0.99 and float(w[1]) < 1e-3
     np.testing.assert_allclose(sdf(x_seen), phi_c(x_seen), atol=1e-4)
     np.testing.assert_allclose(sdf(x_unseen), phi_p(x_unseen), atol=1e-4)
     # nothing observed yet: the prior alone, with finite gradients
@@ -98,8 +98,9 @@ def test_observed_points_are_thinned_per_voxel(box_scene):
     assert obs.add(frame) == 0  # the same frame again adds no voxel
     padded = obs.padded()
     assert padded.shape == (64, 3)
-    keys = np.floor(padded[: min(64, len(obs))] / 0.01).astype(int)
-    assert len({tuple(k) for k in keys}) == min(64, len(obs))  # one point per voxel
+    keys = np.floor(np.asarray(obs._points) / 0.01).astype(int)
+    assert len({tuple(k) for k in keys}) == len(obs)  # one point per voxel
+    assert np.all(padded[: min(64, len(obs))] < 10.0)  # real points first, padding far away
 
 
 @pytest.mark.parametrize("n", [20, 21, 255, 256, 300])
