@@ -39,9 +39,9 @@ class TrialConfig:
 
     pipeline: PipelineConfig = PipelineConfig()
     camera: world.CameraConfig = world.CameraConfig()
-    initial_distance: tuple[float, float] = (0.35, 0.5)  # [m] from the object's centre
-    initial_elevation_deg: tuple[float, float] = (20.0, 65.0)
-    initial_azimuth_deg: tuple[float, float] = (120.0, 240.0)  # 180: from the robot's side
+    initial_distance: tuple[float, float] = (0.3, 0.45)  # [m] from the object's centre
+    initial_elevation_deg: tuple[float, float] = (35.0, 75.0)
+    initial_azimuth_deg: tuple[float, float] = (-180.0, 180.0)  # 180: from the robot's side
     n_surface_samples: int = 20_000  # true-surface samples for Chamfer and coverage
     coverage_radius: float = 0.005  # [m]
 

@@ -305,3 +305,16 @@ def test_bad_input_fallbacks(robot):
         Prior(np.zeros((3, 3)), np.zeros((2, 3)), sphere, np.zeros(3))
     with pytest.raises(ValueError, match="q_start"):
         plan_views(far, robot, np.zeros(6), SMALL)
+
+
+def test_bridge_jumps_interpolates_only_the_jumps():
+    from osvp_jax.path import bridge_jumps
+
+    q = np.zeros((4, 7))
+    q[2:, 3] = 0.35  # one jump of 0.35 rad between waypoints 1 and 2
+    q[3, 0] = 0.05
+    qb, orig = bridge_jumps(q, max_step=0.1)
+    assert len(qb) == 4 + 3 and orig.sum() == 4
+    np.testing.assert_array_equal(qb[orig], q)
+    assert np.abs(np.diff(qb, axis=0)).max() <= 0.1 + 1e-12
+    np.testing.assert_allclose(qb[2:5, 3], [0.0875, 0.175, 0.2625])

@@ -8,7 +8,7 @@ import pytest
 
 from osvp_jax import world
 from osvp_jax.frames import Intrinsics
-from osvp_jax.pipeline import PerceptionConfig, PerceptionError, blend_weights, blended_sdf, object_points
+from osvp_jax.pipeline import PerceptionConfig, PerceptionError, current_surface, object_points, surface_sdf
 from osvp_jax.pipeline import object_region, padded_length
 from osvp_jax.pipeline.perception import ObservedPoints, largest_cluster
 from osvp_jax.replan import analytic_sdf
@@ -56,35 +56,49 @@ def test_largest_cluster_separates_two_blobs():
     assert len(out) == 200 and np.abs(out[:, 0]).max() < 0.05
 
 
-def test_blend_trusts_the_online_map_where_it_has_observed():
-    center = jnp.array([0.5, 0.0, 0.1])
-    phi_c = analytic_sdf.sphere(center, 0.05)  # M_c: the true sphere
-    phi_p = analytic_sdf.sphere(center, 0.04)  # M_p: too small
-    # observed: the +x half of the sphere only
-    u = np.random.default_rng(1).normal(size=(2000, 3))
+def _sphere_points(center, radius, n, seed=0):
+    u = np.random.default_rng(seed).normal(size=(n, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    obs = np.asarray(center) + 0.05 * u[u[:, 0] > 0.2]
-    sdf = blended_sdf(phi_c, phi_p, obs, sigma=0.02)
-    x_seen = center + jnp.array([[0.3, 0.0, 0.0]])  # 0.25 m off the observed side
-    x_unseen = center + jnp.array([[-0.3, 0.0, 0.0]])  # 0.25 m off the unobserved side
-    w = blend_weights(phi_c, obs, 0.02, jnp.concatenate([x_seen, x_unseen]))
-    assert float(w[0]) > 0.99 and float(w[1]) < 1e-3
-    np.testing.assert_allclose(sdf(x_seen), phi_c(x_seen), atol=1e-4)
-    np.testing.assert_allclose(sdf(x_unseen), phi_p(x_unseen), atol=1e-4)
-    # nothing observed yet: the prior alone, with finite gradients
-    far = np.full((16, 3), 1e3)
-    g = jax.grad(lambda x: blended_sdf(phi_c, phi_p, far, 0.02)(x).sum())(x_seen)
-    assert np.all(np.isfinite(np.asarray(g)))
-    np.testing.assert_allclose(blended_sdf(phi_c, phi_p, far, 0.02)(x_seen), phi_p(x_seen), atol=1e-6)
+    return np.asarray(center) + radius * u, u
 
 
-def test_blend_does_not_recompile_for_new_points():
-    phi = analytic_sdf.sphere(jnp.zeros(3), 0.05)
+def test_surface_sdf_matches_the_analytic_sphere_far_and_near():
+    center = np.array([0.5, 0.0, 0.1])
+    pts, nrm = _sphere_points(center, 0.06, 6000)
+    phi = surface_sdf(pts, nrm, tau=0.004)
+    exact = analytic_sdf.sphere(jnp.asarray(center), 0.06)
+    dirs = _sphere_points(np.zeros(3), 1.0, 50, seed=1)[0]
+    for r in (0.31, 0.1, 0.04):  # the camera's range, a collision sphere's, inside
+        x = jnp.asarray(center + r * dirs)
+        # point spacing on the sphere ~ 1.4 mm: the smooth nearest distance is within 2 mm of phi
+        np.testing.assert_allclose(phi(x), exact(x), atol=2e-3)
+    x = jnp.asarray(center + 0.31 * dirs)
+    g = jax.vmap(jax.grad(lambda p: phi(p[None])[0]))(x)
+    cos = np.sum(np.asarray(g) / np.linalg.norm(g, axis=1, keepdims=True) * dirs, axis=1)
+    assert cos.min() > 0.9999  # grad phi points along the normal (Eq. 4)
+
+
+def test_current_surface_prefers_observed_points_over_the_prior():
+    center = np.zeros(3)
+    prior, prior_n = _sphere_points(center, 0.04, 2000)  # M_p: too small
+    true, true_n = _sphere_points(center, 0.05, 4000, seed=2)
+    seen = true[:, 0] > 0.2 * 0.05  # the +x side has been observed
+    pts, nrm, n_obs, n_prior = current_surface(true[seen], true_n[seen], prior, prior_n, 0.02, 4096)
+    assert pts.shape == nrm.shape == (4096, 3) and n_obs + n_prior <= 4096
+    phi = surface_sdf(pts, nrm)
+    seen_side = jnp.array([[0.3, 0.0, 0.0]])
+    unseen_side = jnp.array([[-0.3, 0.0, 0.0]])
+    np.testing.assert_allclose(phi(seen_side), 0.25, atol=2e-3)  # the observed surface
+    np.testing.assert_allclose(phi(unseen_side), 0.26, atol=2e-3)  # the prior's
+    assert np.all(np.isfinite(np.asarray(jax.grad(lambda x: phi(x).sum())(seen_side))))
+
+
+def test_surface_sdf_does_not_recompile_for_new_points():
     f = jax.jit(lambda s, x: s(x))
     x = jnp.ones((4, 3))
     for seed in range(3):
-        obs = np.random.default_rng(seed).normal(size=(64, 3))
-        f(blended_sdf(phi, phi, obs, 0.02), x)
+        pts, nrm = _sphere_points(np.zeros(3), 0.05, 64, seed)
+        f(surface_sdf(pts, nrm), x)
     assert f._cache_size() == 1
 
 
@@ -92,15 +106,13 @@ def test_observed_points_are_thinned_per_voxel(box_scene):
     T = world.default_view(box_scene)
     frame, _ = world.render_with_mask(box_scene, T, Intrinsics.realsense_d435(96, 72))
     region = object_region(object_points(frame, PerceptionConfig()), T, PerceptionConfig())
-    obs = ObservedPoints(region, PerceptionConfig(observed_voxel=0.01, max_observed=64))
+    obs = ObservedPoints(region, PerceptionConfig(observed_voxel=0.01))
     n_new = obs.add(frame)
     assert n_new == len(obs) > 0
     assert obs.add(frame) == 0  # the same frame again adds no voxel
-    padded = obs.padded()
-    assert padded.shape == (64, 3)
     keys = np.floor(np.asarray(obs._points) / 0.01).astype(int)
     assert len({tuple(k) for k in keys}) == len(obs)  # one point per voxel
-    assert np.all(padded[: min(64, len(obs))] < 10.0)  # real points first, padding far away
+    assert obs.points().shape == (len(obs), 3) and len(obs.cloud()) > len(obs)
 
 
 @pytest.mark.parametrize("n", [20, 21, 255, 256, 300])

@@ -7,13 +7,14 @@ into dense, evenly spaced poses and RelaxedIK-style IK to the joint-space initia
 
 from osvp_jax.path.interpolate import InterpolationConfig, PosePath, densify, interpolate_batch, interpolate_pose
 from osvp_jax.path.interpolate import quaternions_wxyz
-from osvp_jax.path.joint_path import JointPath, JointPathConfig, solve_joint_path
+from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, solve_joint_path
 
 __all__ = [
     "InterpolationConfig",
     "JointPath",
     "JointPathConfig",
     "PosePath",
+    "bridge_jumps",
     "densify",
     "interpolate_batch",
     "interpolate_pose",

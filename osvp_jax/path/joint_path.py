@@ -139,4 +139,26 @@ def solve_joint_path(
                      max_joint_step=float(step.max()), message=msg)
 
 
-__all__ = ["JointPath", "JointPathConfig", "solve_joint_path"]
+def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Insert configurations interpolated linearly in joint space wherever consecutive waypoints of
+    q (K, n) [rad] differ by more than max_step in some joint, so that the robot's motion through a
+    reconfiguration (an IK branch switch) is part of the path. Returns (q_bridged (K', n), original
+    (K',) bool: True at the waypoints of q)."""
+    q = np.asarray(q, np.float64)
+    if q.ndim != 2 or len(q) == 0:
+        raise ValueError(f"q must have shape (K, n_dof) with K >= 1, got {q.shape}")
+    if not max_step > 0:
+        raise ValueError(f"max_step must be > 0 rad, got {max_step}")
+    out, orig = [q[:1]], [True]
+    for a, b in zip(q[:-1], q[1:]):
+        n = int(np.ceil(np.abs(b - a).max() / max_step))
+        if n > 1:
+            t = np.arange(1, n)[:, None] / n
+            out.append(a + t * (b - a))
+            orig += [False] * (n - 1)
+        out.append(b[None])
+        orig.append(True)
+    return np.concatenate(out), np.asarray(orig)
+
+
+__all__ = ["JointPath", "JointPathConfig", "bridge_jumps", "solve_joint_path"]

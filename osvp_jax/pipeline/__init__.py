@@ -3,7 +3,7 @@ windowed execution with online mapping and replanning. The world is read only th
 `capture(q, time) -> Frame` callable; the ground truth is never used here.
 """
 
-from osvp_jax.pipeline.blend import blend_weight, blend_weights, blended_sdf
+from osvp_jax.pipeline.blend import current_surface, surface_sdf
 from osvp_jax.pipeline.config import ExecutionConfig, PerceptionConfig, PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path, padded_length
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_points, object_region, prior_from_map
@@ -11,7 +11,6 @@ from osvp_jax.pipeline.run import PlanContext, PlanFn, PlanningError, PipelineRe
 
 __all__ = [
     "Capture", "Execution", "ExecutionConfig", "ObservedPoints", "PerceptionConfig", "PerceptionError",
-    "PipelineConfig", "PipelineResult", "PlanContext", "PlanFn", "PlanningError", "blend_weight", "blend_weights",
-    "blended_sdf", "execute_path", "object_points", "object_region", "padded_length", "plan_ours", "prior_from_map",
-    "run_pipeline",
+    "PipelineConfig", "PipelineResult", "PlanContext", "PlanFn", "PlanningError", "current_surface", "execute_path",
+    "object_points", "object_region", "padded_length", "plan_ours", "prior_from_map", "run_pipeline", "surface_sdf",
 ]  # fmt: skip

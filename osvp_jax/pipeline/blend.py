@@ -1,59 +1,83 @@
-"""The SDF the replanner sees during execution: the online map M_c where it has observed the surface,
-the prior M_p where it has not (Sec. IV-D: M_c is learned while the camera moves; until a region is
-seen, M_p is the best guess).
+"""The SDF the replanner sees during execution: the current surface estimate, M_c where the camera
+has observed the object and the prior M_p where it has not (Sec. IV-D), as a signed distance to a
+set of oriented surface points.
 
-    phi(x) = w(x) phi_c(x) + (1 - w(x)) phi_p(x),
-    w(x)   = exp(-(max(d_obs(x) - |phi_c(x)|, 0) / sigma)^2),
+    S      = observed points (normals from M_c)  U  prior surface points farther than r_replace from them
+    d(x)   = min_j ||x - s_j||, differentiated as sum_j w_j ||x - s_j|| with w = softmax(-||x - s_j|| / tau)
+    phi(x) = sign(sum_j w_j n_j . (x - s_j)) d(x)
 
-with d_obs(x) the distance from x to the nearest observed surface point. Where M_c's surface near x
-has been observed, the nearest observed point is about as far as M_c's surface (d_obs ~ |phi_c|,
-w ~ 1); where M_c's nearest surface is an extrapolation nobody has seen, observed points are
-farther away than it and the prior takes over within a few sigma. w is smooth almost everywhere, and
-the replanner differentiates through the blend by autodiff like through any SDF.
+(the value is the exact nearest distance; its gradient is that of the softmax-weighted distance, so
+the normal turns smoothly between neighbouring points instead of jumping).
+
+Why points and not the networks' phi: the neural maps are trained on the truncation band and the
+free space along the rays (iSDF's losses), so their values 0.25 m from the surface, where the camera
+is, are bounds rather than distances (measured on the analytic sphere: 7 cm off at d* = 0.25 m). The
+distance to the surface points is right at any range; grad phi is the (weighted) unit vector from
+the nearest surface points, i.e. the normal direction of Eqs. (4)-(5). The networks still give the
+normals of the observed points and the reconstruction. Static shapes: S is padded far away.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.tree_util import Partial
+from scipy.spatial import cKDTree
 
 from osvp_jax.replan.analytic_sdf import safe_norm
 
-
-def _nearest_distance(observed: jax.Array, x: jax.Array) -> jax.Array:
-    """min_j ||x_i - o_j|| for x (N, 3), observed (P, 3) (padding far away)."""
-    d2 = jnp.sum(jnp.square(x[:, None, :] - observed[None]), axis=-1)
-    j = jnp.argmin(d2, axis=1)
-    return safe_norm(x - observed[j])
+FAR = 1e3  # [m] where padding points sit
 
 
-def blend_weight(phi_c: jax.Array, d_obs: jax.Array, sigma) -> jax.Array:
-    """w in [0, 1]: 1 where M_c's surface near x was observed, toward 0 where it was not."""
-    gap = jnp.maximum(d_obs - jnp.abs(phi_c), 0.0) / sigma
-    return jnp.exp(-jnp.square(gap))
+def _surface_phi(points, normals, tau, x):
+    d = safe_norm(x[:, None, :] - points[None])  # (N, P)
+    w = jax.nn.softmax(-d / tau, axis=1)
+    soft = jnp.sum(w * d, axis=1)
+    dist = jnp.min(d, axis=1) + (soft - jax.lax.stop_gradient(soft))  # value: nearest; gradient: smooth
+    side = jnp.sum(w * jnp.einsum("pk,npk->np", normals, x[:, None, :] - points[None]), axis=1)
+    return jnp.where(side < 0, -dist, dist)
 
 
-def _blended(phi_c_fn, phi_p_fn, observed, sigma, x):
-    phi_c = phi_c_fn(x)
-    phi_p = phi_p_fn(x)
-    w = blend_weight(phi_c, _nearest_distance(observed, x), sigma)
-    return w * phi_c + (1.0 - w) * phi_p
+def surface_sdf(points, normals, tau: float = 0.005) -> Partial:
+    """phi: (N, 3) -> (N,) [m], the signed smooth distance to oriented points (P, 3) with unit normals
+    (P, 3) (module docstring); a pytree-callable, so new points never recompile."""
+    pts = jnp.asarray(points, jnp.float32)
+    nrm = jnp.asarray(normals, jnp.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
+        raise ValueError(f"points and normals must both have shape (P, 3), got {pts.shape} and {nrm.shape}")
+    if not tau > 0:
+        raise ValueError(f"tau must be > 0 m, got {tau}")
+    return Partial(_surface_phi, pts, nrm, jnp.asarray(tau, jnp.float32))
 
 
-def blended_sdf(phi_c_fn, phi_p_fn, observed_points, sigma: float) -> Partial:
-    """phi (N, 3) -> (N,) blending M_c (phi_c_fn) with M_p (phi_p_fn) by the observed points (P, 3);
-    a pytree-callable (maps and points are leaves: new ones never recompile)."""
-    obs = jnp.asarray(observed_points, jnp.float32)
-    if obs.ndim != 2 or obs.shape[1] != 3:
-        raise ValueError(f"observed_points must have shape (P, 3), got {tuple(obs.shape)}")
-    return Partial(_blended, phi_c_fn, phi_p_fn, obs, jnp.asarray(sigma, jnp.float32))
+def thin(points: np.ndarray, n: int) -> np.ndarray:
+    """Indices of at most n of the points, evenly spread over their order."""
+    return np.arange(len(points)) if len(points) <= n else np.linspace(0, len(points) - 1, n).astype(int)
 
 
-def blend_weights(phi_c_fn, observed_points, sigma: float, x) -> jax.Array:
-    """w(x) at points (N, 3), for logging and plots."""
-    x = jnp.asarray(x, jnp.float32)
-    return blend_weight(phi_c_fn(x), _nearest_distance(jnp.asarray(observed_points, jnp.float32), x), sigma)
+def current_surface(observed, observed_normals, prior_points, prior_normals, replace_radius: float, size: int):
+    """S of the module docstring, padded to `size` points: (points (size, 3), normals (size, 3),
+    number of observed points used, number of prior points used). Observed points take up to half
+    of `size` when the prior needs the rest."""
+    observed = np.asarray(observed, np.float64).reshape(-1, 3)
+    prior_points = np.asarray(prior_points, np.float64).reshape(-1, 3)
+    if len(observed) and len(prior_points):
+        d, _ = cKDTree(observed).query(prior_points, distance_upper_bound=replace_radius)
+        unseen = ~np.isfinite(d)
+    else:
+        unseen = np.ones(len(prior_points), bool)
+    p_idx = np.flatnonzero(unseen)
+    n_prior = min(len(p_idx), size - min(len(observed), size // 2))
+    p_idx = p_idx[thin(p_idx, n_prior)]
+    o_idx = thin(observed, size - len(p_idx))
+    pts = np.full((size, 3), FAR, np.float32)
+    nrm = np.zeros((size, 3), np.float32)
+    nrm[:, 2] = 1.0
+    k = len(o_idx)
+    pts[:k], nrm[:k] = observed[o_idx], np.asarray(observed_normals).reshape(-1, 3)[o_idx]
+    pts[k : k + len(p_idx)], nrm[k : k + len(p_idx)] = prior_points[p_idx], np.asarray(prior_normals)[p_idx]
+    return pts, nrm, k, len(p_idx)
 
 
-__all__ = ["blend_weight", "blend_weights", "blended_sdf"]
+__all__ = ["FAR", "current_surface", "surface_sdf", "thin"]

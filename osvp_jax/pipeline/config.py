@@ -22,7 +22,6 @@ class PerceptionConfig:
     region_margin: float = 0.04  # [m] added around the object's estimated box (the online map's region)
     max_extent: float = 0.45  # [m] an object box larger than this is an error (not an object on the table)
     observed_voxel: float = 0.008  # [m] observed points are kept one per voxel of this size
-    max_observed: int = 4096  # observed points passed to the replanner (static shape)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +38,9 @@ class ExecutionConfig:
     max_gradient_norm: float | None = 20.0  # clip |dE/dq| of a window step: at most eta * 20 rad per step
     capture_spacing: float = 0.06  # [m]
     capture_angle: float = 0.25  # [rad]
-    blend_sigma: float = 0.02  # [m] how fast the online map's weight falls off where it has not observed
+    replace_radius: float = 0.02  # [m] prior surface points this close to an observed point are dropped
+    surface_size: int = 8192  # points of the surface estimate the replanner's SDF is built from (static)
+    surface_tau: float = 0.004  # [m] softness of its nearest distance
     speed: float = 0.1  # [m/s] camera speed along the path (frame time stamps only)
 
 
@@ -59,6 +60,7 @@ class PipelineConfig:
     execution: ExecutionConfig = ExecutionConfig()
     prior_voxel: float = 0.006  # [m] voxels of M_p for the planner's surface points
     mesh_voxel: float = 0.004  # [m] marching-cubes voxels of the meshes
+    max_joint_step: float = 0.1  # [rad] larger steps of the initial joint path are bridged (bridge_jumps)
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
 
     def __post_init__(self):

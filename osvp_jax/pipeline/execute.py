@@ -23,10 +23,10 @@ import numpy as np
 
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
-from osvp_jax.pipeline.blend import blended_sdf
+from osvp_jax.pipeline.blend import current_surface, surface_sdf
 from osvp_jax.pipeline.config import ExecutionConfig
 from osvp_jax.pipeline.perception import ObservedPoints
-from osvp_jax.replan import ReplanParams, gradient_descent, make_replanner
+from osvp_jax.replan import ReplanParams, analytic_sdf, gradient_descent, make_replanner
 from osvp_jax.sdf import OnlineMap
 
 Capture = Callable[[np.ndarray, float], Frame]
@@ -80,7 +80,7 @@ def execute_path(
     capture: Capture,
     online_map: OnlineMap,
     observed: ObservedPoints,
-    phi_prior,
+    prior_surface: tuple[np.ndarray, np.ndarray],
     config: ExecutionConfig,
     *,
     d_star: float,
@@ -90,7 +90,8 @@ def execute_path(
     progress: Callable[[int, int], None] | None = None,
 ) -> Execution:
     """Execute q_path (N, 7) [rad] from its first waypoint (where the camera already is and whose frame
-    M_c has already seen). phi_prior: M_p as a pytree-callable SDF (the fallback of the blend)."""
+    M_c has already seen). prior_surface: M_p's surface points and outward normals (N, 3) each, the
+    fallback where nothing has been observed (see `osvp_jax.pipeline.blend`)."""
     q_path = np.asarray(q_path, np.float64)
     n = len(q_path)
     rc = config.replan
@@ -107,8 +108,18 @@ def execute_path(
     e_orient = np.full(n, np.nan)
     rp = replanner_for(rc, config.max_gradient_norm) if replan else None
     state = None
+
+    def current_sdf():
+        obs = observed.points()
+        nrm = np.asarray(online_map.map.normals(obs)) if len(obs) else np.zeros((0, 3))
+        pts, nrm, _, _ = current_surface(obs, nrm, *prior_surface, config.replace_radius, config.surface_size)
+        return surface_sdf(pts, nrm, config.surface_tau)
+
     if replan:
-        state = rp.init(q_work, phi_prior, robot, params, learning_rate=config.learning_rate)
+        # init checks the path and builds the state; its SDF check runs at every collision sphere of
+        # every waypoint, too many points for the surface SDF: a small sphere in the region stands in
+        placeholder = analytic_sdf.sphere(np.asarray(region.center), 0.01)
+        state = rp.init(q_work, placeholder, robot, params, learning_rate=config.learning_rate)
 
     T_exec = np.asarray(robot.camera_pose(q_path[:1]), np.float64)
     last_T = T_exec[0]
@@ -120,7 +131,7 @@ def execute_path(
     for k, start in enumerate(range(0, n, rc.stride)):
         if replan:
             t_r = time.perf_counter()
-            sdf = blended_sdf(online_map.map.as_function(), phi_prior, observed.padded(), config.blend_sigma)
+            sdf = current_sdf()
             it = k * rc.iters_per_window
             state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(it, jnp.int32),
                                    start=jnp.asarray(start, jnp.int32))  # fmt: skip

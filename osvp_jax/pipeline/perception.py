@@ -120,16 +120,9 @@ class ObservedPoints:
     def __len__(self) -> int:
         return len(self._points)
 
-    def padded(self, far: float = 1e3) -> np.ndarray:
-        """(max_observed, 3) float32: the first max_observed points, the rest far away (masked by distance)."""
-        n = self.config.max_observed
-        out = np.full((n, 3), far, np.float32)
-        if self._points:
-            pts = np.asarray(self._points, np.float32)
-            if len(pts) > n:  # evenly thinned, so every observed part keeps points
-                pts = pts[np.linspace(0, len(pts) - 1, n).astype(int)]
-            out[: len(pts)] = pts
-        return out
+    def points(self) -> np.ndarray:
+        """The observed surface points, one per voxel (M, 3) [m]."""
+        return np.asarray(self._points, np.float64).reshape(-1, 3)
 
     def cloud(self) -> np.ndarray:
         return np.concatenate(self.all_points) if self.all_points else np.zeros((0, 3), np.float32)

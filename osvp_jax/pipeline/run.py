@@ -19,7 +19,7 @@ import trimesh
 
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
-from osvp_jax.path import JointPath, PosePath, densify, solve_joint_path
+from osvp_jax.path import JointPath, PosePath, bridge_jumps, densify, solve_joint_path
 from osvp_jax.pipeline.config import PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_points, object_region, prior_from_map
@@ -143,12 +143,15 @@ def run_pipeline(
         messages.append(f"initial path IK: {joint_path.message}")
     if joint_path.success.mean() < 0.5:
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
+    q_initial, _ = bridge_jumps(joint_path.q, config.max_joint_step)
+    if len(q_initial) > len(joint_path.q):
+        messages.append(f"{len(q_initial) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
     timings["path_ik"] = time.perf_counter() - t0
     timings["planning_s"] = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
     execution = execute_path(
-        joint_path.q, robot, capture, online, observed, prior_map.as_function(), config.execution,
+        q_initial, robot, capture, online, observed, (prior.surface_points, prior.surface_normals), config.execution,
         d_star=config.d_star, table_height=pc.table_height, replan=replan,
         progress=None if progress is None else (lambda d, n: progress("execution", d, n)),
     )  # fmt: skip

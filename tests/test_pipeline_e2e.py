@@ -1,0 +1,71 @@
+"""End-to-end runs of the pipeline in the simulator (Fig. 2, Sec. V): `osvp-jax run` on a small
+built-in object with small frames, its outputs and metrics, and ours against the DM-OSVP baseline
+on the analytic sphere. These are the slowest tests (a few minutes on 2 cores)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from osvp_jax import cli, experiment
+
+pytestmark = pytest.mark.e2e
+
+
+@pytest.fixture(scope="module")
+def sphere_runs(tmp_path_factory):
+    """ours through the CLI (64x48 frames) and dm-osvp through run_trial, both on the sphere, seed 0."""
+    out = tmp_path_factory.mktemp("run_ours")
+    rc = cli.main(["run", "--object", "sphere", "--seed", "0", "--image", "64x48", "--out", str(out), "--quiet"])
+    config = cli._trial_config(cli.build_parser().parse_args(["run", "--image", "64x48"]))
+    dm = experiment.run_trial("sphere", "dm-osvp", 0, None, config, plots=False)
+    return rc, out, dm
+
+
+def test_run_writes_every_output(sphere_runs):
+    rc, out, _ = sphere_runs
+    assert rc == 0
+    for name in ("metrics.json", "trajectory.npz", "object_world.ply", "reconstruction.ply", "camera_paths.png",
+                 "errors.png"):  # fmt: skip
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(experiment.METRIC_KEYS) <= set(m) and m["status"] == "ok"
+    tr = np.load(out / "trajectory.npz")
+    n = len(tr["q"])
+    assert tr["q"].shape == (n, 7) and tr["T_world_cam"].shape == (n, 4, 4)
+    assert tr["initial_T_world_cam"].shape[1:] == (4, 4)
+    # the executed camera poses are the FK of the executed joint path
+    import kinematics
+
+    np.testing.assert_allclose(np.asarray(kinematics.load_panda().camera_pose(tr["q"])), tr["T_world_cam"], atol=1e-4)
+
+
+def test_metrics_are_finite_and_in_range(sphere_runs):
+    _, out, _ = sphere_runs
+    m = json.loads((out / "metrics.json").read_text())
+    assert 0.0 <= m["coverage"] <= 1.0
+    assert m["mde_m"] >= 0 and m["moe"] >= 0 and m["moe"] <= 2.0
+    assert m["path_length_m"] > 0 and m["n_views"] >= 2
+    assert m["pdsa_per_m2"] > 0 and m["chamfer_m"] > 0 and m["chamfer_sq_m2"] > 0
+    assert m["chamfer_sq_m2"] <= m["chamfer_m"] ** 2 * 10 + 1e-6  # squared distances vs their mean
+    assert 0 < m["planning_s"] <= m["total_s"]
+    assert m["d_star_m"] == 0.25
+    # the camera saw most of the sphere, and the reconstruction is within centimetres of it
+    assert m["coverage"] > 0.5 and m["chamfer_m"] < 0.03
+
+
+def test_ours_beats_dm_osvp_on_the_sphere(sphere_runs):
+    _, out, dm = sphere_runs
+    ours = json.loads((out / "metrics.json").read_text())
+    assert dm.status == "ok", dm.reason
+    assert ours["mde_m"] < dm.metrics["mde_m"]
+    assert ours["moe"] < dm.metrics["moe"]
+
+
+def test_a_bad_mesh_fails_cleanly(tmp_path):
+    bad = tmp_path / "broken.obj"
+    bad.write_text("this is not a mesh\n")
+    assert cli.main(["run", "--mesh", str(bad), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    outcome = experiment.run_trial(str(bad), "ours", 0, tmp_path / "t")
+    assert outcome.status == "failed" and "broken.obj" in outcome.reason
+    assert (tmp_path / "t" / "metrics.json").is_file()
