@@ -3,25 +3,33 @@ analytic SDF and with a neural SDF, compile time separately; beside the paper's 
 (31 ms per point, GTX 1660 + i7-10750H).
 
     python benchmarks/window_latency.py [--quick] [--json PATH] [--batches 1,64,1024] [--sdf analytic,neural]
+                                        [--variants ...] [--compile-threads N]
 
-The neural SDF is a stand-in of iSDF's size written here with flax (the project's neural SDF module is
-written in parallel): iSDF's positional embedding (21 fixed directions, sin at 2^k, k = 0..8, input
-scale 0.4, plus the raw coordinates), 6 hidden layers of width 256 with softplus(beta = 100) and the
-skip connection that concatenates the embedding after the third, scalar output x 0.14. It is
-untrained (the latency does not depend on the weights' values).
+The neural SDF is the project's own map network, `osvp_jax.sdf` at iSDF's size (`sdf.isdf_network()`:
+positional embedding with 21 directions and 9 frequencies, 6 x 256 softplus(100) layers with the skip
+concatenation, output x 0.14, phi = max(network, region box)), with initial weights (`sdf.init_params`,
+region a 0.3 m cube around the object) passed as `sdf.as_function(...)`; the latency does not depend on
+the weights' values.
 
-Variants of the step: `exact` queries the SDF at the 20 camera positions and at all 61 collision
-spheres of every waypoint (61 x 20 = 1220 more points); `bounded` queries it exactly only at the 32
-(waypoint, sphere) pairs of the window with the smallest lower bound on phi - r (the 1-Lipschitz
-bound from the camera's own SDF value, and a ball around the object) and prices the others at that
-bound, so the network runs at 20 + 32 points; `bounded-fixed-normal` also holds the normal fixed in
-the orientation gradient as the paper's chain rule does (J_z^T n, no second derivatives of the SDF).
+Variants of the step (`VARIANTS`): `exact` queries the SDF at the 20 camera positions and at all 60
+collision spheres of every waypoint (1200 more points) and differentiates the normal too; `bounded`
+queries it exactly only at the k = 32 (waypoint, sphere) pairs of the window with the smallest lower
+bound on phi - r (the 1-Lipschitz bound from the camera's own SDF value, and a ball around the object)
+and prices the others at that bound; `bounded-fixed-normal` also holds the normal fixed in the
+orientation gradient as the paper's chain rule does (J_z^T n, no second derivatives of the SDF);
+`k16-fixed-normal` / `k8-fixed-normal` spend 16 / 8 exact sphere queries; a `-bf16` suffix runs the
+network's hidden matmuls in bfloat16 with float32 accumulation (`NetworkConfig.matmul_dtype`);
+`exact-fixed-normal` is the reference the approximations are compared with. Each record of a variant
+with a reference (`REFERENCE`) carries `update_rel_diff`: max |dq - dq_ref| / max |dq_ref| of one step
+from the same state (dq the change of the path), i.e. how much the approximation changes the step.
 Waypoint-updates per second = batch x window / step time.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import dataclasses
 import json
 import os
 import platform
@@ -32,14 +40,13 @@ from pathlib import Path
 # benchmarks/kinematics.py shares its name with the `kinematics` package: keep this folder off the path.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-import flax.linen as nn  # noqa: E402
-import jax
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
-from jax.tree_util import Partial
 
 import kinematics
 from osvp_jax import replan
+from osvp_jax import sdf as osdf
 from osvp_jax.replan import analytic_sdf
 
 PAPER_S_PER_WINDOW_STEP = 0.62
@@ -50,42 +57,28 @@ OBJECT_RADIUS = 0.1
 SPHERE_QUERIES = 32  # exact SDF queries at collision spheres per window in the bounded variants
 
 
-class ISDFSizedMLP(nn.Module):
-    """iSDF-sized SDF network: embedding -> 3 x 256 -> concat(embedding) -> 3 x 256 -> 1 (x 0.14)."""
-
-    width: int = 256
-    n_freq: int = 9  # k = 0..8 (iSDF's Franka configuration)
-    scale: float = 0.4
-    beta: float = 100.0
-
-    @nn.compact
-    def __call__(self, x):
-        dirs = np.random.default_rng(0).standard_normal((21, 3))
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        xs = self.scale * x
-        proj = xs @ jnp.asarray(dirs.T, x.dtype)  # (N, 21)
-        freqs = 2.0 ** jnp.arange(self.n_freq, dtype=x.dtype)
-        emb = jnp.concatenate([xs, jnp.sin(proj[..., None] * freqs).reshape(x.shape[0], -1)], axis=-1)
-        act = lambda h: jax.nn.softplus(self.beta * h) / self.beta  # noqa: E731
-        init = nn.initializers.xavier_normal()
-        h = emb
-        for i in range(6):
-            if i == 3:
-                h = jnp.concatenate([h, emb], axis=-1)
-            h = act(nn.Dense(self.width, kernel_init=init)(h))
-        return 0.14 * nn.Dense(1, kernel_init=init)(h)[:, 0]
+# name: (exact sphere queries per window or None for all, differentiate the normal, matmul dtype)
+VARIANTS = {
+    "exact": (None, True, None),
+    "exact-fixed-normal": (None, False, None),
+    "bounded": (32, True, None),
+    "bounded-fixed-normal": (32, False, None),
+    "k16-fixed-normal": (16, False, None),
+    "k8-fixed-normal": (8, False, None),
+    "bounded-fixed-normal-bf16": (32, False, "bfloat16"),
+    "k16-fixed-normal-bf16": (16, False, "bfloat16"),
+    "k8-fixed-normal-bf16": (8, False, "bfloat16"),
+}
+DEFAULT_VARIANTS = "exact,bounded,bounded-fixed-normal,k16-fixed-normal,k8-fixed-normal"
+REFERENCE = {name: ("exact" if v[1] else "exact-fixed-normal") for name, v in VARIANTS.items() if v[0] is not None or v[2]}
+NETWORK_REGION_HALF_EXTENT = 0.15  # [m], the map's region box around the object
 
 
-_MLP = ISDFSizedMLP()
-
-
-def _mlp_sdf(params, x):
-    return _MLP.apply(params, x)
-
-
-def neural_sdf(key=jax.random.PRNGKey(0)) -> Partial:
-    params = _MLP.init(key, jnp.zeros((1, 3)))
-    return Partial(_mlp_sdf, params)
+def neural_sdf(matmul_dtype=None, key=jax.random.PRNGKey(0)):
+    """The project's iSDF-size map network as a pytree-callable phi (osvp_jax.sdf.as_function)."""
+    cfg = dataclasses.replace(osdf.isdf_network(), matmul_dtype=matmul_dtype)
+    params = osdf.init_params(cfg, key, OBJECT_CENTER, (NETWORK_REGION_HALF_EXTENT,) * 3)
+    return osdf.as_function(cfg, params)
 
 
 def _paths(robot, batch: int) -> np.ndarray:
@@ -112,34 +105,51 @@ def device_name() -> str:
     return f"cpu: {model}, {os.cpu_count()} cores"
 
 
-def bench_one(robot, sdf_name, sdf, variant, batch, n_rep):
-    k = None if variant == "exact" else SPHERE_QUERIES
-    energy = replan.EnergyConfig(sphere_queries=k, normal_gradient=variant != "bounded-fixed-normal")
+def _setup(robot, sdf, variant, batch):
+    k, normal_gradient, _ = VARIANTS[variant]
+    energy = replan.EnergyConfig(sphere_queries=k, normal_gradient=normal_gradient)
     config = replan.ReplanConfig(window=WINDOW, energy=energy)
     params = replan.ReplanParams(bound_center=jnp.asarray(OBJECT_CENTER, jnp.float32), bound_radius=OBJECT_RADIUS)
     rp = replan.make_replanner(config)
     q = _paths(robot, batch)
     state = rp.init(q[0] if batch == 1 else q, sdf, robot, params)
     fn = rp.step.jitted if batch == 1 else rp.step_batched.jitted
+    return fn, state, params
+
+
+def compile_one(robot, sdf, variant, batch):
+    fn, state, params = _setup(robot, sdf, variant, batch)
     t0 = time.perf_counter()
     compiled = fn.lower(state, sdf, robot, params).compile()
-    compile_s = time.perf_counter() - t0
+    return compiled, state, params, time.perf_counter() - t0
+
+
+def time_one(robot, sdf_name, sdf, variant, batch, compiled, state, params, compile_s, min_time_s, max_rep):
     state, _ = compiled(state, sdf, robot, params)
     jax.block_until_ready(state.q)
     times = []
-    for _ in range(n_rep):
+    t_start = time.perf_counter()
+    while len(times) < max_rep and (len(times) < 5 or time.perf_counter() - t_start < min_time_s):
         t0 = time.perf_counter()
         state, _ = compiled(state, sdf, robot, params)
         jax.block_until_ready(state.q)
         times.append(time.perf_counter() - t0)
     times = np.asarray(times)
     median = float(np.median(times))
+    k, normal_gradient, matmul_dtype = VARIANTS[variant]
     return dict(
         device=device_name(), backend=jax.default_backend(), sdf=sdf_name, variant=variant, batch=batch,
-        window=WINDOW, median_ms=1e3 * median, p90_ms=1e3 * float(np.percentile(times, 90)), compile_s=compile_s,
-        waypoint_updates_per_s=batch * WINDOW / median, n_rep=n_rep,
+        window=WINDOW, sphere_queries=k, normal_gradient=normal_gradient, matmul_dtype=matmul_dtype,
+        median_ms=1e3 * median, p90_ms=1e3 * float(np.percentile(times, 90)), compile_s=compile_s,
+        waypoint_updates_per_s=batch * WINDOW / median, n_rep=len(times),
         speedup_vs_paper=PAPER_S_PER_WINDOW_STEP / (median / batch),  # per window step
     )
+
+
+def step_change(compiled, state, sdf, robot, params) -> np.ndarray:
+    """dq of one step from `state` (the path's change), float64 on the host."""
+    new, _ = compiled(state, sdf, robot, params)
+    return np.asarray(new.q, np.float64) - np.asarray(state.q, np.float64)
 
 
 def main(argv=None):
@@ -148,33 +158,77 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="write the records (a JSON list) here")
     ap.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64,1024)")
     ap.add_argument("--sdf", default="analytic,neural", help="comma-separated: analytic, neural")
-    ap.add_argument(
-        "--variants", default=None,
-        help="comma-separated: exact, bounded, bounded-fixed-normal (default all; --quick: exact, bounded)",
-    )
+    ap.add_argument("--variants", default=None,
+                    help=f"comma-separated, of {sorted(VARIANTS)} (default {DEFAULT_VARIANTS}; --quick: exact, bounded)")
+    ap.add_argument("--compile-threads", type=int, default=1,
+                    help="compile the cases in this many threads first, then time them one by one")
+    ap.add_argument("--min-time", type=float, default=None, help="seconds of timed steps per case (default 1; quick 0.3)")
     args = ap.parse_args(argv)
     robot = kinematics.load_panda()
     batches = [int(b) for b in (args.batches or ("1" if args.quick else "1,64,1024")).split(",")]
-    variants = (args.variants or ("exact,bounded" if args.quick else "exact,bounded,bounded-fixed-normal")).split(",")
-    sdfs = {
-        "analytic": analytic_sdf.sphere(OBJECT_CENTER.astype(np.float32), OBJECT_RADIUS),
-        "neural": neural_sdf(),
-    }
-    records = []
-    print(f"backend {jax.default_backend()}, device {device_name()}; paper: {PAPER_S_PER_WINDOW_STEP * 1e3:.0f} ms per window step")
-    print(f"{'sdf':9s} {'variant':20s} {'batch':>6s} {'median ms':>10s} {'p90 ms':>9s} {'compile s':>10s} {'wp-upd/s':>11s} {'x paper':>8s}")
-    for sdf_name in args.sdf.split(","):
-        for variant in variants:
-            for batch in batches:
-                cost = batch * (20 if sdf_name == "analytic" else 400)
-                n_rep = max(3, min(200, (2000 if args.quick else 20000) // cost))
-                rec = bench_one(robot, sdf_name, sdfs[sdf_name], variant, batch, n_rep)
-                records.append(rec)
-                print(
-                    f"{sdf_name:9s} {variant:20s} {batch:6d} {rec['median_ms']:10.3f} {rec['p90_ms']:9.3f} "
-                    f"{rec['compile_s']:10.2f} {rec['waypoint_updates_per_s']:11.3g} {rec['speedup_vs_paper']:8.0f}",
-                    flush=True,
-                )
+    variants = (args.variants or ("exact,bounded" if args.quick else DEFAULT_VARIANTS)).split(",")
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        ap.error(f"--variants: unknown {unknown}; known: {sorted(VARIANTS)}")
+    min_time = args.min_time if args.min_time is not None else (0.3 if args.quick else 1.0)
+    variants.sort(key=lambda v: v not in REFERENCE.values())  # references first: the others compare with them
+    cases = [(s, v, b) for s in args.sdf.split(",") for v in variants for b in batches]
+    sdfs = {}
+    for s, v, _ in cases:
+        key = (s, VARIANTS[v][2])
+        if key not in sdfs:
+            sdfs[key] = (analytic_sdf.sphere(OBJECT_CENTER.astype(np.float32), OBJECT_RADIUS) if s == "analytic"
+                         else neural_sdf(VARIANTS[v][2]))  # fmt: skip
+    sdf_of = lambda s, v: sdfs[(s, VARIANTS[v][2])]  # noqa: E731
+
+    def build(case):
+        s, v, b = case
+        try:
+            return compile_one(robot, sdf_of(s, v), v, b)
+        except Exception as err:  # e.g. out of device memory at a large batch: recorded, not fatal
+            return err
+
+    with concurrent.futures.ThreadPoolExecutor(max(1, args.compile_threads)) as pool:
+        if args.compile_threads > 1:
+            built = dict(zip(cases, pool.map(build, cases)))
+        else:
+            built = None
+        records = []
+        print(f"backend {jax.default_backend()}, device {device_name()}; paper: {PAPER_S_PER_WINDOW_STEP * 1e3:.0f} ms per window step")
+        print(f"{'sdf':9s} {'variant':26s} {'batch':>6s} {'median ms':>10s} {'p90 ms':>9s} {'compile s':>10s} {'wp-upd/s':>11s} {'x paper':>8s} {'d(step)':>8s}")
+        changes = {}
+        for case in cases:
+            s, v, b = case
+            got = built[case] if built is not None else build(case)
+            if isinstance(got, Exception):
+                msg = str(got).splitlines()[0][:200]
+                records.append(dict(device=device_name(), backend=jax.default_backend(), sdf=s, variant=v, batch=b,
+                                    window=WINDOW, error=msg))  # fmt: skip
+                print(f"{s:9s} {v:26s} {b:6d} failed: {msg}", flush=True)
+                continue
+            compiled, state, params, compile_s = got
+            try:
+                rec = time_one(robot, s, sdf_of(s, v), v, b, compiled, state, params, compile_s, min_time, 200)
+                changes[case] = step_change(compiled, state, sdf_of(s, v), robot, params)
+            except Exception as err:
+                msg = str(err).splitlines()[0][:200]
+                records.append(dict(device=device_name(), sdf=s, variant=v, batch=b, window=WINDOW, error=msg))
+                print(f"{s:9s} {v:26s} {b:6d} failed: {msg}", flush=True)
+                continue
+            ref = (s, REFERENCE.get(v), b)
+            if ref in changes:
+                dq_ref = changes[ref]
+                rec["update_rel_diff"] = float(np.abs(changes[case] - dq_ref).max() / max(np.abs(dq_ref).max(), 1e-30))
+            records.append(rec)
+            diff = rec.get("update_rel_diff")
+            print(
+                f"{s:9s} {v:26s} {b:6d} {rec['median_ms']:10.3f} {rec['p90_ms']:9.3f} "
+                f"{rec['compile_s']:10.2f} {rec['waypoint_updates_per_s']:11.3g} {rec['speedup_vs_paper']:8.0f} "
+                f"{'' if diff is None else f'{diff:8.1e}'}",
+                flush=True,
+            )
+            if built is not None:
+                built[case] = None  # free the executable
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(records, indent=1))

@@ -22,11 +22,13 @@ Terms (names are the keys of `Weights`):
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 
 from kinematics import fk
 from kinematics.model import Robot
@@ -172,24 +174,81 @@ def sdf_value_and_grad(sdf, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     return phi, grad
 
 
-def kinematics_of(q: jax.Array, sdf, robot: Robot) -> WindowKinematics:
+def _check_sdf_tangents(sdf_dot) -> None:
+    if not all(isinstance(t, SymbolicZero) for t in jax.tree_util.tree_leaves(sdf_dot)):
+        raise ValueError(
+            "the replanner's SDF queries are differentiated with respect to the points only, not the SDF's "
+            "parameters (sdf_query reuses grad phi as the derivative of phi); differentiate sdf(x) directly"
+        )
+
+
+@jax.custom_jvp
+def _query_first_order(sdf, x):
+    return sdf_value_and_grad(sdf, x)
+
+
+@functools.partial(_query_first_order.defjvp, symbolic_zeros=True)
+def _query_first_order_jvp(primals, tangents):
+    sdf, x = primals
+    sdf_dot, x_dot = tangents
+    _check_sdf_tangents(sdf_dot)
+    phi, grad = sdf_value_and_grad(sdf, x)
+    if isinstance(x_dot, SymbolicZero):
+        return (phi, grad), (jnp.zeros_like(phi), jnp.zeros_like(grad))
+    # d phi = grad phi . dx (the gradient already computed); grad phi held fixed (no Hessian).
+    return (phi, grad), (jnp.sum(grad * x_dot, axis=-1), jnp.zeros_like(grad))
+
+
+@jax.custom_jvp
+def _query_second_order(sdf, x):
+    return sdf_value_and_grad(sdf, x)
+
+
+@functools.partial(_query_second_order.defjvp, symbolic_zeros=True)
+def _query_second_order_jvp(primals, tangents):
+    sdf, x = primals
+    sdf_dot, x_dot = tangents
+    _check_sdf_tangents(sdf_dot)
+    if isinstance(x_dot, SymbolicZero):
+        phi, grad = sdf_value_and_grad(sdf, x)
+        return (phi, grad), (jnp.zeros_like(phi), jnp.zeros_like(grad))
+    # Forward-over-reverse: grad phi and its directional derivative H dx in one pass; d phi = grad . dx.
+    (phi, grad), (_, grad_dot) = jax.jvp(lambda y: sdf_value_and_grad(sdf, y), (x,), (x_dot,))
+    return (phi, grad), (jnp.sum(grad * x_dot, axis=-1), grad_dot)
+
+
+def sdf_query(sdf, x: jax.Array, hessian: bool = True) -> tuple[jax.Array, jax.Array]:
+    """phi(x) (N,) and grad phi(x) (N, 3) for the energies, with derivatives that reuse them.
+
+    Differentiating phi(p(q)) by plain autodiff runs the SDF's backward pass again for every
+    cotangent (and the replanner's step pulls back two: the total and the orientation energy). Here
+    the derivative of phi is the gradient already computed, d phi = grad phi . dx, so the network runs
+    one forward and one backward pass per point however often the result is differentiated.
+    `hessian`: the derivative of grad phi is H dx (forward-over-reverse: needed when the normal's
+    dependence on q is differentiated, `EnergyConfig.normal_gradient`), else grad phi is held fixed
+    (zero derivative). Not differentiable with respect to the SDF's parameters (a clear error)."""
+    return (_query_second_order if hessian else _query_first_order)(sdf, x)
+
+
+def kinematics_of(q: jax.Array, sdf, robot: Robot, hessian: bool = True) -> WindowKinematics:
     """One forward-kinematics pass over waypoints q (w, n): every link's frame once, from which the
-    camera (Eq. 1, 2) and the collision sphere centres follow, plus phi and grad phi at the cameras."""
+    camera (Eq. 1, 2) and the collision sphere centres follow, plus phi and grad phi at the cameras
+    (one SDF query, `sdf_query`; `hessian`: differentiate grad phi too, else it is held fixed)."""
     # Both walk the same chain: under jit, XLA's common-subexpression elimination makes it one pass.
     R_cam, p_cam = jax.vmap(fk.camera_transform, (None, 0))(robot, q)
     z_cam = R_cam[..., 2]
     centers = jax.vmap(fk.sphere_centers, (None, 0))(robot, q)
-    phi, grad = sdf_value_and_grad(sdf, p_cam)
+    phi, grad = sdf_query(sdf, p_cam, hessian)
     return WindowKinematics(p_cam, z_cam, phi, grad, centers)
 
 
 def prepare(window: Window, ctx: Context) -> Window:
     """The window with its kinematics (`Window.kin`) computed once for all terms."""
-    return window._replace(kin=kinematics_of(window.inner, ctx.sdf, ctx.robot))
+    return window._replace(kin=kinematics_of(window.inner, ctx.sdf, ctx.robot, ctx.config.normal_gradient))
 
 
 def _kin(window: Window, ctx: Context) -> WindowKinematics:
-    return window.kin if window.kin is not None else kinematics_of(window.inner, ctx.sdf, ctx.robot)
+    return window.kin if window.kin is not None else prepare(window, ctx).kin
 
 
 def camera_errors(ctx: Context, q: jax.Array, kin: WindowKinematics | None = None):
@@ -197,7 +256,7 @@ def camera_errors(ctx: Context, q: jax.Array, kin: WindowKinematics | None = Non
     n = grad phi / ||grad phi|| (NaN-safe). Returns (e_dist (w,), e_orient (w,), phi (w,), p (w, 3))."""
     if kin is None:
         p, z = camera_frames(ctx.robot, q)
-        phi, grad = sdf_value_and_grad(ctx.sdf, p)
+        phi, grad = sdf_query(ctx.sdf, p, ctx.config.normal_gradient)
     else:
         p, z, phi, grad = kin.p_cam, kin.z_cam, kin.phi_cam, kin.grad_cam
     n = safe_normalize(grad)
@@ -259,12 +318,12 @@ def collision(window: Window, ctx: Context) -> jax.Array:
     w, S = centers.shape[:2]
     k = ctx.config.sphere_queries
     if k is None or k >= w * S:
-        phi = ctx.sdf(centers.reshape(-1, 3)).reshape(w, S)
+        phi = sdf_query(ctx.sdf, centers.reshape(-1, 3), False)[0].reshape(w, S)
         return jnp.sum(soft_exp(-(phi - radii) / tau))
     bound = _sphere_lower_bounds(ctx, centers, radii, kin.phi_cam, kin.p_cam).reshape(-1)
     _, idx = jax.lax.top_k(-jax.lax.stop_gradient(bound), k)  # (k,) over all waypoints and spheres
     radii_flat = jnp.tile(radii, w)
-    phi_near = ctx.sdf(centers.reshape(-1, 3)[idx]) - radii_flat[idx]
+    phi_near = sdf_query(ctx.sdf, centers.reshape(-1, 3)[idx], False)[0] - radii_flat[idx]
     chosen = jnp.zeros((w * S,), bool).at[idx].set(True)
     far = jnp.where(chosen, 0.0, soft_exp(-bound / tau))
     return jnp.sum(soft_exp(-phi_near / tau)) + jnp.sum(far)
@@ -349,5 +408,5 @@ __all__ = [
     "Context", "EnergyConfig", "N_NEIGHBOURS", "ReplanParams", "TERMS", "Term", "Weights", "Window",
     "WindowKinematics", "kinematics_of", "prepare",
     "camera_errors", "camera_frames", "collision", "coverage", "curvature", "distance", "joint_limits",
-    "named_energy", "orientation", "safe_normalize", "sdf_value_and_grad", "table", "tension", "total_energy",
+    "named_energy", "orientation", "safe_normalize", "sdf_query", "sdf_value_and_grad", "table", "tension", "total_energy",
 ]

@@ -33,7 +33,9 @@ from kinematics import check_q, fk, jacobians
 from kinematics.model import Robot
 from osvp_jax.replan import window as win_ops
 from osvp_jax.replan.analytic_sdf import as_sdf
-from osvp_jax.replan.energies import Context, EnergyConfig, ReplanParams, camera_errors, prepare, total_energy
+from osvp_jax.replan.energies import (
+    Context, EnergyConfig, ReplanParams, camera_errors, camera_frames, orientation, prepare, total_energy,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,8 +120,33 @@ def window_gradient(q_path, start, sdf, robot: Robot, params: ReplanParams, conf
         return jnp.stack([total, orient]), (parts, window.kin.phi_cam - params.d_star)
 
     q_in = win.inner
-    values, pullback, (parts, e_dist) = jax.vjp(energies, q_in, has_aux=True)
     use_ns = config.nullspace and "orient" in ecfg.terms
+    if use_ns and not ecfg.normal_gradient:
+        # The normal is held fixed, so the orientation energy depends on q only through the camera
+        # axis z_c(q): its gradient is one pullback through the camera's forward kinematics, with the
+        # window's normals as constants, instead of a second pullback through the whole energy (the
+        # SDF queries and every collision sphere).
+        def energy_and_kin(q_inner):
+            window = prepare(win_ops.with_inner(win, q_inner), ctx)
+            total, parts = total_energy(window, ctx)
+            return total, (parts, window.kin)
+
+        total, pullback, (parts, kin) = jax.vjp(energy_and_kin, q_in, has_aux=True)
+        (g_total,) = pullback(jnp.ones_like(total))
+
+        def orient_energy(q_inner):
+            p_cam, z_cam = camera_frames(robot, q_inner)
+            window = win_ops.with_inner(win, q_inner)._replace(kin=kin._replace(p_cam=p_cam, z_cam=z_cam))
+            return params.weights.orient * orientation(window, ctx)
+
+        g_orient = jax.grad(orient_energy)(q_in)
+        J_p = jax.vmap(jacobians.position_jacobian, (None, 0))(robot, q_in)
+        N = jax.vmap(jacobians.nullspace_projector, (0, None))(J_p, params.damping)
+        in_ns = jnp.abs(kin.phi_cam - params.d_star) < params.eps_pos
+        projected = jnp.einsum("wij,wj->wi", N, g_orient)
+        g = g_total + jnp.where(in_ns[:, None], projected - g_orient, 0.0)
+        return g, total, parts, in_ns
+    values, pullback, (parts, e_dist) = jax.vjp(energies, q_in, has_aux=True)
     if use_ns:
         (grads,) = jax.vmap(pullback)(jnp.eye(2, dtype=values.dtype))
         g_total, g_orient = grads[0], grads[1]

@@ -38,8 +38,14 @@ class NetworkConfig:
     input_scale: float = 0.4  # x_local = (x - center) * input_scale (x in m)
     beta: float = 100.0  # softplus sharpness
     output_scale: float = 0.14  # SDF = output_scale * network output [m]
+    # "bfloat16": the hidden layers' matmuls take bfloat16 inputs and weights and accumulate and return
+    # float32 (mixed precision, for fast queries on GPUs; biases, activations and the output layer stay
+    # float32). None: every matmul in the parameters' dtype. Same parameters either way.
+    matmul_dtype: str | None = None
 
     def __post_init__(self):
+        if self.matmul_dtype not in (None, "bfloat16"):
+            raise ValueError(f"NetworkConfig.matmul_dtype must be None or 'bfloat16', got {self.matmul_dtype!r}")
         for name in ("width", "n_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -94,6 +100,14 @@ def embed(x_local: jax.Array, max_freq_log2: int) -> jax.Array:
     return jnp.concatenate([x_local, s.reshape(*x_local.shape[:-1], -1)], axis=-1)
 
 
+def _bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """lax.dot_general on bfloat16 copies of both operands, accumulated and returned in lhs's dtype."""
+    del precision, preferred_element_type
+    out = jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
+                              preferred_element_type=jnp.float32)  # fmt: skip
+    return out.astype(lhs.dtype)
+
+
 class SDFNet(nn.Module):
     """The MLP of iSDF on embedded points; returns the raw scalar (before output_scale)."""
 
@@ -104,11 +118,12 @@ class SDFNet(nn.Module):
         c = self.config
         act = lambda h: jax.nn.softplus(c.beta * h) / c.beta  # noqa: E731
         init = nn.initializers.xavier_normal()
+        dot = _bf16_dot_general if c.matmul_dtype == "bfloat16" else None
         h = e
         for i in range(c.n_layers):
             if i == c.n_layers // 2 and c.n_layers > 1:
                 h = jnp.concatenate([h, e], axis=-1)
-            h = act(nn.Dense(c.width, kernel_init=init, dtype=e.dtype, param_dtype=e.dtype)(h))
+            h = act(nn.Dense(c.width, kernel_init=init, dtype=e.dtype, param_dtype=e.dtype, dot_general=dot)(h))
         return nn.Dense(1, kernel_init=init, dtype=e.dtype, param_dtype=e.dtype)(h)[..., 0]
 
 
