@@ -1,13 +1,16 @@
 """Benchmark of the SDF stage (issue 4): training step, prior fit, online update, queries.
 
     python benchmarks/sdf.py [--quick] [--json PATH] [--presets cpu,isdf] [--max-steps N] [--study]
+                             [--budget N] [--matmul bfloat16]
 
 For each preset: seconds per training step (online window), the prior fit from one frame, the
 update per new frame over a 10-frame stream of an analytic sphere (tests/sdf_scenes.py), and the
 query time of phi and phi + grad for 1k and 100k points; compile times separately. `--max-steps N`
 caps every training call at N steps (for the iSDF preset on a CPU, where one step takes seconds): the
 prior fit is scaled by (steps / N), an update gets its left-out steps added at the measured step time;
-such numbers are marked "scaled". `--study` trains candidate
+such numbers are marked "scaled". `--budget N` sets `MapConfig.max_steps_per_update` (the steps a
+frame asks for beyond N are carried over to the next updates; the steps still pending after the stream
+are reported); `--matmul bfloat16` sets `NetworkConfig.matmul_dtype`. `--study` trains candidate
 designs on the same stream until the median |phi| on the observed surface and the median normal
 error reach a target and reports the training time to get there (speed at equal accuracy).
 Runs unchanged on a GPU (the JSON records the backend and device).
@@ -71,15 +74,21 @@ def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: i
         out["prior_visible_median_mm"] = 1e3 * float(np.median(np.abs(np.asarray(prior.phi(vis)))))
     # Online stream: update per new frame.
     oc = dataclasses.replace(cfg, steps_keyframe=capped(cfg.steps_keyframe), steps_frame=capped(cfg.steps_frame))
+    if cfg.max_steps_per_update is not None:
+        oc = dataclasses.replace(oc, max_steps_per_update=capped(cfg.max_steps_per_update))
     region = S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
-    om = S.OnlineMap(region, oc, jax.random.key(1))
-    times, kfs, missing = [], [], []
+    om, t_create = _timed(lambda: S.OnlineMap(region, oc, jax.random.key(1)))
+    out["online_create_s"] = t_create  # includes compiling the training loop and the keyframe test
+    times, kfs, missing, steps_run = [], [], [], []
     for f in frames:
         info, t = _timed(om.update, f)
-        full = cfg.steps_keyframe if info.keyframe else cfg.steps_frame
         times.append(t)
         kfs.append(info.keyframe)
-        missing.append(full - info.steps)  # steps left out by --max-steps
+        steps_run.append(info.steps)
+        run_full = info.steps if cap is None else (cfg.max_steps_per_update or (cfg.steps_keyframe if info.keyframe else cfg.steps_frame))
+        missing.append(max(run_full - info.steps, 0) if cap is not None else 0)  # left out by --max-steps
+    out["steps_per_update"] = steps_run
+    out["pending_after_stream"] = om.pending_steps
     # Seconds per training step, on the full window, after compilation.
     n = 3 if quick else 10
     n = min(n, cap) if cap else n
@@ -169,6 +178,8 @@ def main(argv=None) -> int:
     ap.add_argument("--study-budget", type=float, default=300.0, help="seconds of training per candidate")
     ap.add_argument("--study-target-mm", type=float, default=1.0, help="median |phi| target [mm]")
     ap.add_argument("--study-target-deg", type=float, default=8.0, help="median normal error target [deg]")
+    ap.add_argument("--budget", type=int, default=None, help="MapConfig.max_steps_per_update for every preset")
+    ap.add_argument("--matmul", default=None, choices=["bfloat16"], help="NetworkConfig.matmul_dtype")
     args = ap.parse_args(argv)
     presets = {"cpu": S.cpu_preset, "isdf": S.isdf_preset}
     names = [p.strip() for p in args.presets.split(",") if p.strip()]
@@ -186,7 +197,11 @@ def main(argv=None) -> int:
     results = []
     for p in names:
         cap = args.max_steps
-        r = bench_preset(p, presets[p](), frames, shape, args.quick, cap)
+        pc = dataclasses.replace(presets[p](), max_steps_per_update=args.budget)
+        if args.matmul:
+            pc = dataclasses.replace(pc, network=dataclasses.replace(pc.network, matmul_dtype=args.matmul))
+        r = bench_preset(p, pc, frames, shape, args.quick, cap)
+        r["budget"], r["matmul_dtype"] = args.budget, args.matmul
         results.append(r)
     hdr = (f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
            f"{'(median)':>8s} {'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
@@ -199,6 +214,13 @@ def main(argv=None) -> int:
               f"{r['query_phi_1000_s'] * 1e3:6.2f}ms {r['query_phi_100000_s'] * 1e3:7.1f}ms "
               f"{r['query_phi_grad_1000_s'] * 1e3:6.2f}ms {r['query_phi_grad_100000_s'] * 1e3:7.1f}ms "
               f"{'' if mm is None else f'{mm:8.2f}'}")  # fmt: skip
+    for r in results:
+        fr, kf = r["update_frame_s"], r["update_keyframe_s"]
+        print(f"{r['preset']}: updates ordinary {'-' if fr is None else f'{fr * 1e3:.1f} ms'}, keyframe "
+              f"{'-' if kf is None else f'{kf * 1e3:.1f} ms'} ({r['n_keyframes']} of {len(r['steps_per_update'])}), max "
+              f"{r['update_max_s'] * 1e3:.1f} ms; steps per update {r['steps_per_update']}, pending after the stream "
+              f"{r['pending_after_stream']}; OnlineMap() {r['online_create_s']:.2f} s (compiles); budget {r['budget']}, "
+              f"matmul {r['matmul_dtype']}")  # fmt: skip
     if any(r["prior_scaled"] or r["update_scaled"] for r in results):
         print(f"* scaled from --max-steps {args.max_steps} to the preset's step counts")
     out = {"benchmark": "sdf", "env": env, "quick": args.quick, "max_steps": args.max_steps, "results": results}

@@ -241,3 +241,33 @@ def test_sweeping_weights_and_parameters_does_not_recompile():
     values = [float(consumer(m.as_function(), x)) for m in (om.map, S.OnlineMap(_region(shape), CFG).map)]
     assert consumer._cache_size() == 1 and values[0] != values[1]
     np.testing.assert_allclose(values[0], float(jnp.sum(jnp.exp(-om.map.phi(x) / 0.05))), rtol=1e-6)
+
+
+def test_step_budget_carries_keyframe_steps_over():
+    """MapConfig.max_steps_per_update: no update runs more than the budget; the steps a frame asks for
+    and does not get are carried over (pending) and run by later updates, train() or catch_up()."""
+    shape = sc.Sphere()
+    frames = sc.views(shape, 4, 40, 30)
+    budget = CFG.steps_frame  # an ordinary frame's steps: a keyframe's extra steps stay pending
+    cfg = dataclasses.replace(CFG, max_steps_per_update=budget)
+    om = S.OnlineMap(_region(shape), cfg, jax.random.key(0))
+    owed = ran = n_kf = 0
+    for f in frames:
+        info = om.update(f)
+        owed += CFG.steps_keyframe if info.keyframe else CFG.steps_frame
+        ran += info.steps
+        n_kf += info.keyframe
+        assert info.steps == budget and info.pending == om.pending_steps == owed - ran
+    # Each keyframe (the first frame is one) leaves its steps beyond the budget pending.
+    extra = n_kf * (CFG.steps_keyframe - CFG.steps_frame)
+    assert n_kf >= 1 and om.pending_steps == extra > 2
+    om.train(2)
+    assert om.pending_steps == extra - 2
+    assert np.isfinite(om.catch_up()) and om.pending_steps == 0 and np.isnan(om.catch_up())
+    assert om.map.params_finite()
+    # Without a budget nothing is ever pending (the default, unchanged behaviour).
+    plain = S.OnlineMap(_region(shape), CFG, jax.random.key(0), warm_up=False)
+    info = plain.update(frames[0])
+    assert info.steps == CFG.steps_keyframe and info.pending == plain.pending_steps == 0
+    with pytest.raises(ValueError, match="max_steps_per_update"):
+        S.OnlineMap(_region(shape), dataclasses.replace(CFG, max_steps_per_update=0))

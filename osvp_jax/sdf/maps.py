@@ -95,6 +95,11 @@ class MapConfig:
     max_keyframes: int = 16
     steps_keyframe: int = 60  # steps after a new keyframe
     steps_frame: int = 10  # steps after an ordinary frame
+    # Step budget of one OnlineMap.update: None runs every step a frame asks for at once (the frame's
+    # steps_keyframe or steps_frame); n runs at most n and carries the rest over to the next updates
+    # (and to OnlineMap.train / catch_up), so a keyframe's extra steps are spread over the frames after
+    # it and every update's latency is bounded (iSDF trains continuously beside the stream instead).
+    max_steps_per_update: int | None = None
     prior_steps: int = 300  # steps of fit_prior
     prior_rays: int = 200  # fit_prior: rays per step
     prior_back: int = 4  # fit_prior: samples per ray around the assumed back surface
@@ -186,13 +191,14 @@ def _ray_box(o, d, lo, hi):
     return np.maximum(np.minimum(t1, t2).max(-1), 0.0), np.maximum(t1, t2).min(-1)
 
 
-def frame_rays(frame: Frame, region: Region | None, config: MapConfig, key, closing: bool, name="frame"):
+def frame_rays(frame: Frame, region: Region | None, config: MapConfig, key, closing: bool, name="frame",
+               image: bool = True):  # fmt: skip
     """Rays of `frame` that pass through the object region, at most `config.rays_stored` of them.
 
     With `closing`, the assumed back surface of the prior (mirror through the farthest visible
     depth along the mean viewing direction) is attached to each object ray. Returns the region
     actually used (estimated from the points when `region` is None), the FrameRays and the
-    projection image.
+    projection image (None unless `image`: only the prior labels samples by projection).
     """
     check_frame(frame, name)
     p, d = backproject(frame)
@@ -235,6 +241,8 @@ def frame_rays(frame: Frame, region: Region | None, config: MapConfig, key, clos
 
     rays = FrameRays(pad(o), pad(d), pad(D, 1.0), pad(back, BIG), pad(t0), pad(np.maximum(t_far, t0)), n,
                      p[is_obj], back_pts)  # fmt: skip
+    if not image:
+        return region, rays, None
     # Projection image (prior): front and back z-depth per pixel; background surfaces have no inside.
     K = frame.intrinsics
     depth_z = np.where(frame.valid(), np.asarray(frame.depth, np.float64), 0.0)
@@ -354,9 +362,10 @@ def _init_state(params, config: MapConfig, n_slots: int):
 class UpdateInfo(NamedTuple):
     used: bool  # False: the frame was skipped (with a warning)
     keyframe: bool
-    steps: int
-    loss: float  # mean loss of the last step (NaN if skipped)
+    steps: int  # training steps this update ran
+    loss: float  # mean loss of the last step (NaN if skipped or no step ran)
     explained: float  # keyframe check: fraction of test rays whose rendered depth was within tolerance
+    pending: int = 0  # steps owed after this update (carried over under MapConfig.max_steps_per_update)
 
 
 class OnlineMap:
@@ -364,16 +373,22 @@ class OnlineMap:
 
     `update(frame)` stores the frame's rays, decides whether it is a keyframe (fewer than
     `keyframe_fraction` of `keyframe_rays` test rays rendered within `keyframe_tol` relative depth
-    error), and takes `steps_keyframe` or `steps_frame` AdamW steps over the window. Unusable frames
-    are skipped with a warning and leave the map unchanged. `map` is the current SDFMap.
+    error), and takes `steps_keyframe` or `steps_frame` AdamW steps over the window (with
+    `MapConfig.max_steps_per_update`, at most that many now; the rest stay `pending_steps` and run in
+    the next updates, `train` or `catch_up`). Unusable frames are skipped with a warning and leave the
+    map unchanged. `map` is the current SDFMap. With `warm_up` (default) the constructor compiles the
+    training loop and the keyframe test, so that no update pays for compilation.
     """
 
-    def __init__(self, region: Region, config: MapConfig | None = None, key=None):
+    def __init__(self, region: Region, config: MapConfig | None = None, key=None, warm_up: bool = True):
         if not isinstance(region, Region):
             raise TypeError(f"region must be a Region (e.g. the prior's .region), got {type(region).__name__}")
         self.config = cpu_preset() if config is None else config
         if self.config.samples.n_recent < 1:
             raise ValueError("OnlineMap needs config.samples.n_recent >= 1")
+        budget = self.config.max_steps_per_update
+        if budget is not None and (not isinstance(budget, int) or budget < 1):
+            raise ValueError(f"MapConfig.max_steps_per_update must be None or a positive int, got {budget!r}")
         key = jax.random.key(0) if key is None else key
         self._key, k_init = jax.random.split(key)
         self.region = region
@@ -395,8 +410,30 @@ class OnlineMap:
         self._recent: list[int] = []  # slots of the latest frames, newest last
         self._keyframes: list[int] = []
         self.n_frames = 0
+        self._pending = 0
         self._lp = c.loss_params()
+        self._no_image = _dummy_image()
+        if warm_up:
+            self._warm_up()
 
+    def _warm_up(self) -> None:
+        """Compile train_steps (run for 0 steps: the state is unchanged) and the keyframe test's
+        render_depth for the shapes `update` uses."""
+        c = self.config
+        n = c.keyframe_rays
+        z = jnp.zeros((n,), jnp.float32)
+        jax.block_until_ready(render_depth(self._params, jnp.zeros((n, 3)), jnp.zeros((n, 3)), z, z,
+                                           net_cfg=c.network))  # fmt: skip
+        recent = jnp.zeros((c.samples.n_recent,), jnp.int32)
+        store = RayStore(*(jnp.asarray(self._rays[f]) for f in RayStore._fields))
+        out = train_steps(self._state, self._params, store, recent, jnp.zeros((self.n_slots,), bool), self._no_image,
+                          self._lp, 0, self._key, net_cfg=c.network, cfg=c.samples, optimizer=_OPTIMIZER)  # fmt: skip
+        jax.block_until_ready(out)
+
+    @property
+    def pending_steps(self) -> int:
+        """Training steps owed to the frames so far and not yet run (see MapConfig.max_steps_per_update)."""
+        return self._pending
     @property
     def map(self) -> SDFMap:
         return SDFMap(self.config.network, self._params._replace(net=self._state.net), self.region)
@@ -427,18 +464,18 @@ class OnlineMap:
         c = self.config
         k_rays, k_check, k_train = jax.random.split(self._next_key(), 3)
         try:
-            _, rays, _ = frame_rays(frame, self.region, c, k_rays, closing=False)
+            _, rays, _ = frame_rays(frame, self.region, c, k_rays, closing=False, image=False)
         except BadFrameError as err:
             warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=2)
-            return UpdateInfo(False, False, 0, float("nan"), float("nan"))
+            return UpdateInfo(False, False, 0, float("nan"), float("nan"), self._pending)
         explained = 0.0 if not self._keyframes else self._explained(rays, k_check)
         is_kf = explained < c.keyframe_fraction
         n_recent = c.samples.n_recent
         slot = self.n_frames % n_recent
         self._put(slot, rays)
         self._recent = [s for s in self._recent if s != slot] + [slot]
-        fl = np.asarray(self._state.frame_loss)
         if is_kf:
+            fl = np.asarray(self._state.frame_loss)
             if len(self._keyframes) < c.max_keyframes:
                 kslot = n_recent + len(self._keyframes)
                 self._keyframes.append(kslot)
@@ -449,9 +486,12 @@ class OnlineMap:
             fl[kslot] = max(fl.max(), 1.0)
             self._state = self._state._replace(frame_loss=jnp.asarray(fl))
         self.n_frames += 1
-        steps = c.steps_keyframe if is_kf else c.steps_frame
+        self._pending += c.steps_keyframe if is_kf else c.steps_frame
+        budget = c.max_steps_per_update
+        steps = self._pending if budget is None else min(self._pending, budget)
+        self._pending -= steps
         loss = self._train(steps, k_train)
-        return UpdateInfo(True, bool(is_kf), steps, loss, explained)
+        return UpdateInfo(True, bool(is_kf), steps, loss, explained, self._pending)
 
     def _train(self, steps: int, key) -> float:
         c = self.config
@@ -461,17 +501,25 @@ class OnlineMap:
         kf_mask[self._keyframes] = True
         store = RayStore(*(jnp.asarray(self._rays[f]) for f in RayStore._fields))
         self._state, loss = train_steps(self._state, self._params, store, jnp.asarray(recent, jnp.int32),
-                                        jnp.asarray(kf_mask), _dummy_image(), self._lp, int(steps), key,
+                                        jnp.asarray(kf_mask), self._no_image, self._lp, int(steps), key,
                                         net_cfg=c.network, cfg=c.samples, optimizer=_OPTIMIZER)  # fmt: skip
         return float(loss)
 
     def train(self, n_steps: int) -> float:
         """Extra steps over the stored frames without a new one (e.g. while the robot waits).
 
-        Returns the mean loss of the last step. Raises ValueError before the first frame.
+        They count against `pending_steps`. Returns the mean loss of the last step. Raises ValueError
+        before the first frame.
         """
         if self.n_frames == 0:
             raise ValueError("OnlineMap.train: no frame yet; call update(frame) first")
         if int(n_steps) < 0:
             raise ValueError(f"n_steps must be >= 0, got {n_steps}")
+        self._pending = max(self._pending - int(n_steps), 0)
         return self._train(int(n_steps), self._next_key())
+
+    def catch_up(self) -> float:
+        """Run the `pending_steps` now (e.g. when the robot stops); the loss of the last step (NaN if none)."""
+        if self._pending == 0:
+            return float("nan")
+        return self.train(self._pending)
