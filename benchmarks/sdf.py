@@ -55,23 +55,27 @@ def _accuracy(sdf_map, shape, frames):
     return float(np.median(np.abs(phi))), float(np.median(ang))
 
 
-def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: int | None) -> dict:
+def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: int | None,
+                 online_only: bool = False) -> dict:  # fmt: skip
     out: dict = {"preset": name, "network": dataclasses.asdict(cfg.network), "samples": dataclasses.asdict(cfg.samples),
                  "points_per_step": cfg.samples.points_per_step}  # fmt: skip
     scale = lambda n: 1.0 if cap is None or n <= cap else n / cap  # noqa: E731
     capped = lambda n: n if cap is None else min(n, cap)  # noqa: E731
-    # Prior fit from one frame (first call compiles).
     n_prior = cfg.prior_steps
-    pc = dataclasses.replace(cfg, prior_steps=capped(n_prior))
-    _, t_first = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)).params)
-    prior, t_run = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)))
     out["prior_steps"] = n_prior
-    out["prior_compile_s"] = t_first - t_run
-    out["prior_fit_s"] = t_run * scale(n_prior)
-    out["prior_scaled"] = scale(n_prior) != 1.0
-    if not out["prior_scaled"]:
-        vis, _ = sc.observed_surface(frames[:1])
-        out["prior_visible_median_mm"] = 1e3 * float(np.median(np.abs(np.asarray(prior.phi(vis)))))
+    if online_only:
+        out.update(prior_compile_s=float("nan"), prior_fit_s=float("nan"), prior_scaled=False)
+    # Prior fit from one frame (first call compiles).
+    pc = dataclasses.replace(cfg, prior_steps=capped(n_prior))
+    if not online_only:
+        _, t_first = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)).params)
+        prior, t_run = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)))
+        out["prior_compile_s"] = t_first - t_run
+        out["prior_fit_s"] = t_run * scale(n_prior)
+        out["prior_scaled"] = scale(n_prior) != 1.0
+        if not out["prior_scaled"]:
+            vis, _ = sc.observed_surface(frames[:1])
+            out["prior_visible_median_mm"] = 1e3 * float(np.median(np.abs(np.asarray(prior.phi(vis)))))
     # Online stream: update per new frame.
     oc = dataclasses.replace(cfg, steps_keyframe=capped(cfg.steps_keyframe), steps_frame=capped(cfg.steps_frame))
     if cfg.max_steps_per_update is not None:
@@ -110,7 +114,7 @@ def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: i
     # Queries.
     rng = np.random.default_rng(0)
     mp = om.map
-    for npts in (1_000, 100_000):
+    for npts in () if online_only else (1_000, 100_000):
         x = jnp.asarray(np.asarray(shape.center) + rng.uniform(-0.1, 0.1, (npts, 3)), jnp.float32)
         for label, fn in (("phi", S.sdf_values), ("phi_grad", S.sdf_values_and_grads)):
             t0 = time.perf_counter()
@@ -178,8 +182,10 @@ def main(argv=None) -> int:
     ap.add_argument("--study-budget", type=float, default=300.0, help="seconds of training per candidate")
     ap.add_argument("--study-target-mm", type=float, default=1.0, help="median |phi| target [mm]")
     ap.add_argument("--study-target-deg", type=float, default=8.0, help="median normal error target [deg]")
-    ap.add_argument("--budget", type=int, default=None, help="MapConfig.max_steps_per_update for every preset")
-    ap.add_argument("--matmul", default=None, choices=["bfloat16"], help="NetworkConfig.matmul_dtype")
+    ap.add_argument("--budget", default="none",
+                    help="comma list of MapConfig.max_steps_per_update values (none: no budget), each run per preset")
+    ap.add_argument("--matmul", default="none", help="comma list of NetworkConfig.matmul_dtype values: none, bfloat16")
+    ap.add_argument("--online-only", action="store_true", help="skip the prior fit and the queries")
     args = ap.parse_args(argv)
     presets = {"cpu": S.cpu_preset, "isdf": S.isdf_preset}
     names = [p.strip() for p in args.presets.split(",") if p.strip()]
@@ -197,12 +203,17 @@ def main(argv=None) -> int:
     results = []
     for p in names:
         cap = args.max_steps
-        pc = dataclasses.replace(presets[p](), max_steps_per_update=args.budget)
-        if args.matmul:
-            pc = dataclasses.replace(pc, network=dataclasses.replace(pc.network, matmul_dtype=args.matmul))
-        r = bench_preset(p, pc, frames, shape, args.quick, cap)
-        r["budget"], r["matmul_dtype"] = args.budget, args.matmul
-        results.append(r)
+        for mm in args.matmul.split(","):
+            for b in args.budget.split(","):
+                budget = None if b == "none" else int(b)
+                pc = presets[p]()
+                if budget is not None:
+                    pc = dataclasses.replace(pc, max_steps_per_update=budget)
+                if mm != "none":
+                    pc = dataclasses.replace(pc, network=dataclasses.replace(pc.network, matmul_dtype=mm))
+                r = bench_preset(p, pc, frames, shape, args.quick, cap, args.online_only)
+                r["budget"], r["matmul_dtype"] = budget, None if mm == "none" else mm
+                results.append(r)
     hdr = (f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
            f"{'(median)':>8s} {'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
     print(hdr)
@@ -211,8 +222,8 @@ def main(argv=None) -> int:
         print(f"{r['preset']:7s} {r['points_per_step']:8d} {r['step_s'] * 1e3:7.1f}ms {r['prior_fit_s']:9.2f}s"
               f"{'*' if r['prior_scaled'] else ' '}{r['prior_compile_s']:8.1f}s {r['update_mean_s']:7.3f}s"
               f"{'*' if r['update_scaled'] else ' '}{r['update_median_s']:7.3f}s {r['update_max_s']:6.2f}s "
-              f"{r['query_phi_1000_s'] * 1e3:6.2f}ms {r['query_phi_100000_s'] * 1e3:7.1f}ms "
-              f"{r['query_phi_grad_1000_s'] * 1e3:6.2f}ms {r['query_phi_grad_100000_s'] * 1e3:7.1f}ms "
+              f"{r.get('query_phi_1000_s', np.nan) * 1e3:6.2f}ms {r.get('query_phi_100000_s', np.nan) * 1e3:7.1f}ms "
+              f"{r.get('query_phi_grad_1000_s', np.nan) * 1e3:6.2f}ms {r.get('query_phi_grad_100000_s', np.nan) * 1e3:7.1f}ms "
               f"{'' if mm is None else f'{mm:8.2f}'}")  # fmt: skip
     for r in results:
         fr, kf = r["update_frame_s"], r["update_keyframe_s"]

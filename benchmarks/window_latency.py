@@ -76,7 +76,9 @@ NETWORK_REGION_HALF_EXTENT = 0.15  # [m], the map's region box around the object
 
 def neural_sdf(matmul_dtype=None, key=jax.random.PRNGKey(0)):
     """The project's iSDF-size map network as a pytree-callable phi (osvp_jax.sdf.as_function)."""
-    cfg = dataclasses.replace(osdf.isdf_network(), matmul_dtype=matmul_dtype)
+    cfg = osdf.isdf_network()
+    if matmul_dtype is not None:
+        cfg = dataclasses.replace(cfg, matmul_dtype=matmul_dtype)
     params = osdf.init_params(cfg, key, OBJECT_CENTER, (NETWORK_REGION_HALF_EXTENT,) * 3)
     return osdf.as_function(cfg, params)
 
