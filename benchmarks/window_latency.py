@@ -19,7 +19,8 @@ and prices the others at that bound; `bounded-fixed-normal` also holds the norma
 orientation gradient as the paper's chain rule does (J_z^T n, no second derivatives of the SDF);
 `k16-fixed-normal` / `k8-fixed-normal` spend 16 / 8 exact sphere queries; a `-bf16` suffix runs the
 network's hidden matmuls in bfloat16 with float32 accumulation (`NetworkConfig.matmul_dtype`);
-`exact-fixed-normal` is the reference the approximations are compared with. Each record of a variant
+`exact-fixed-normal` is the reference the approximations are compared with; `k8-fixed-normal-no-nullspace`
+(a diagnostic, not the paper's method) leaves out Eq. 12's nullspace projection. Each record of a variant
 with a reference (`REFERENCE`) carries `update_rel_diff`: max |dq - dq_ref| / max |dq_ref| of one step
 from the same state (dq the change of the path), i.e. how much the approximation changes the step.
 Waypoint-updates per second = batch x window / step time.
@@ -68,9 +69,12 @@ VARIANTS = {
     "bounded-fixed-normal-bf16": (32, False, "bfloat16"),
     "k16-fixed-normal-bf16": (16, False, "bfloat16"),
     "k8-fixed-normal-bf16": (8, False, "bfloat16"),
+    "k8-fixed-normal-no-nullspace": (8, False, None),  # diagnostic: without Eq. 12's projection
 }
+NO_NULLSPACE = {"k8-fixed-normal-no-nullspace"}
 DEFAULT_VARIANTS = "exact,bounded,bounded-fixed-normal,k16-fixed-normal,k8-fixed-normal"
-REFERENCE = {name: ("exact" if v[1] else "exact-fixed-normal") for name, v in VARIANTS.items() if v[0] is not None or v[2]}
+REFERENCE = {name: ("exact" if v[1] else "exact-fixed-normal") for name, v in VARIANTS.items()
+             if (v[0] is not None or v[2]) and name not in NO_NULLSPACE}  # fmt: skip
 NETWORK_REGION_HALF_EXTENT = 0.15  # [m], the map's region box around the object
 
 
@@ -110,7 +114,7 @@ def device_name() -> str:
 def _setup(robot, sdf, variant, batch):
     k, normal_gradient, _ = VARIANTS[variant]
     energy = replan.EnergyConfig(sphere_queries=k, normal_gradient=normal_gradient)
-    config = replan.ReplanConfig(window=WINDOW, energy=energy)
+    config = replan.ReplanConfig(window=WINDOW, energy=energy, nullspace=variant not in NO_NULLSPACE)
     params = replan.ReplanParams(bound_center=jnp.asarray(OBJECT_CENTER, jnp.float32), bound_radius=OBJECT_RADIUS)
     rp = replan.make_replanner(config)
     q = _paths(robot, batch)
