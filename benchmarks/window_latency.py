@@ -35,6 +35,7 @@ import json
 import os
 import platform
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -123,8 +124,8 @@ def _setup(robot, sdf, variant, batch):
     return fn, state, params
 
 
-def compile_one(robot, sdf, variant, batch):
-    fn, state, params = _setup(robot, sdf, variant, batch)
+def compile_one(setup, sdf, robot):
+    fn, state, params = setup
     t0 = time.perf_counter()
     compiled = fn.lower(state, sdf, robot, params).compile()
     return compiled, state, params, time.perf_counter() - t0
@@ -187,10 +188,14 @@ def main(argv=None):
                          else neural_sdf(VARIANTS[v][2]))  # fmt: skip
     sdf_of = lambda s, v: sdfs[(s, VARIANTS[v][2])]  # noqa: E731
 
+    lock = threading.Lock()
+
     def build(case):
         s, v, b = case
         try:
-            return compile_one(robot, sdf_of(s, v), v, b)
+            with lock:  # the replanner's init queries the SDF at every path point: one at a time
+                setup = _setup(robot, sdf_of(s, v), v, b)
+            return compile_one(setup, sdf_of(s, v), robot)
         except Exception as err:  # e.g. out of device memory at a large batch: recorded, not fatal
             return err
 

@@ -242,19 +242,29 @@ def _check_path(q_path, robot: Robot, config: ReplanConfig) -> np.ndarray:
     return np.clip(q, lo, hi)
 
 
+CHECK_CHUNK = 65536  # points per SDF call of check_sdf: bounds its memory (a big network's activations)
+
+
 def check_sdf(sdf, q_path, robot: Robot) -> None:
     """ValueError if phi does not map (N, 3) -> (N,) or is not finite at the path's camera positions
-    and collision spheres (the points the replanner will query)."""
+    and collision spheres (the points the replanner will query). The points are queried in chunks of
+    `CHECK_CHUNK`, so that a batch of many paths does not need the network's activations for all of
+    them at once."""
     q = jnp.asarray(q_path, robot.lower.dtype).reshape(-1, robot.n_dof)
     p = jax.vmap(fk.camera_position, (None, 0))(robot, q)
     c = jax.vmap(fk.sphere_centers, (None, 0))(robot, q).reshape(-1, 3)
     for name, x in (("camera positions", p), ("collision sphere centres", c)):
-        try:
-            phi = np.asarray(sdf(x))
-        except Exception as err:  # any failure of a user function, reported with context
-            raise ValueError(f"sdf failed on {x.shape[0]} points of shape (N, 3) ({name}): {err}") from err
-        if phi.shape != (x.shape[0],):
-            raise ValueError(f"sdf must map points (N, 3) to values (N,); got {phi.shape} for {x.shape} ({name})")
+        parts = []
+        for lo in range(0, x.shape[0], CHECK_CHUNK):
+            xc = x[lo : lo + CHECK_CHUNK]
+            try:
+                phi = np.asarray(sdf(xc))
+            except Exception as err:  # any failure of a user function, reported with context
+                raise ValueError(f"sdf failed on {xc.shape[0]} points of shape (N, 3) ({name}): {err}") from err
+            if phi.shape != (xc.shape[0],):
+                raise ValueError(f"sdf must map points (N, 3) to values (N,); got {phi.shape} for {xc.shape} ({name})")
+            parts.append(phi)
+        phi = np.concatenate(parts)
         bad = ~np.isfinite(phi)
         if bad.any():
             i = int(np.argmax(bad))

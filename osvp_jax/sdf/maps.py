@@ -417,10 +417,11 @@ class OnlineMap:
             self._warm_up()
 
     def _warm_up(self) -> None:
-        """Compile train_steps (run for 0 steps: the state is unchanged) and the keyframe test's
-        render_depth for the shapes `update` uses."""
+        """Compile train_steps (run for 0 steps: the state is unchanged) and the keyframe test (its
+        choice of test rays and render_depth) for the shapes `update` uses. Consumes no PRNG key."""
         c = self.config
         n = c.keyframe_rays
+        jax.block_until_ready(jax.random.randint(self._key, (n,), 0, 1))
         z = jnp.zeros((n,), jnp.float32)
         jax.block_until_ready(render_depth(self._params, jnp.zeros((n, 3)), jnp.zeros((n, 3)), z, z,
                                            net_cfg=c.network))  # fmt: skip
