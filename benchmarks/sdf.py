@@ -89,8 +89,9 @@ def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: i
         times.append(t)
         kfs.append(info.keyframe)
         steps_run.append(info.steps)
-        run_full = info.steps if cap is None else (cfg.max_steps_per_update or (cfg.steps_keyframe if info.keyframe else cfg.steps_frame))
-        missing.append(max(run_full - info.steps, 0) if cap is not None else 0)  # left out by --max-steps
+        # Steps left out by --max-steps (with a budget: the budget, as if the backlog never ran dry).
+        wanted = cfg.max_steps_per_update or (cfg.steps_keyframe if info.keyframe else cfg.steps_frame)
+        missing.append(0 if cap is None else max(wanted - info.steps, 0))
     out["steps_per_update"] = steps_run
     out["pending_after_stream"] = om.pending_steps
     # Seconds per training step, on the full window, after compilation.

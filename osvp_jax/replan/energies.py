@@ -408,5 +408,6 @@ __all__ = [
     "Context", "EnergyConfig", "N_NEIGHBOURS", "ReplanParams", "TERMS", "Term", "Weights", "Window",
     "WindowKinematics", "kinematics_of", "prepare",
     "camera_errors", "camera_frames", "collision", "coverage", "curvature", "distance", "joint_limits",
-    "named_energy", "orientation", "safe_normalize", "sdf_query", "sdf_value_and_grad", "table", "tension", "total_energy",
+    "named_energy", "orientation", "safe_normalize", "sdf_query", "sdf_value_and_grad", "table", "tension",
+    "total_energy",
 ]
