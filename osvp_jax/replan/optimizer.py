@@ -33,7 +33,9 @@ from kinematics import check_q, fk, jacobians
 from kinematics.model import Robot
 from osvp_jax.replan import window as win_ops
 from osvp_jax.replan.analytic_sdf import as_sdf
-from osvp_jax.replan.energies import Context, EnergyConfig, ReplanParams, camera_errors, prepare, total_energy
+from osvp_jax.replan.energies import (
+    Context, EnergyConfig, ReplanParams, camera_errors, camera_frames, orientation, prepare, total_energy,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,8 +128,33 @@ def window_gradient(q_path, start, sdf, robot: Robot, params: ReplanParams, conf
         return jnp.stack([total, orient]), (parts, window.kin.phi_cam - params.d_star)
 
     q_in = win.inner
-    values, pullback, (parts, e_dist) = jax.vjp(energies, q_in, has_aux=True)
     use_ns = config.nullspace and "orient" in ecfg.terms
+    if use_ns and not ecfg.normal_gradient:
+        # The normal is held fixed, so the orientation energy depends on q only through the camera
+        # axis z_c(q): its gradient is one pullback through the camera's forward kinematics, with the
+        # window's normals as constants, instead of a second pullback through the whole energy (the
+        # SDF queries and every collision sphere).
+        def energy_and_kin(q_inner):
+            window = prepare(win_ops.with_inner(win, q_inner), ctx)
+            total, parts = total_energy(window, ctx)
+            return total, (parts, window.kin)
+
+        total, pullback, (parts, kin) = jax.vjp(energy_and_kin, q_in, has_aux=True)
+        (g_total,) = pullback(jnp.ones_like(total))
+
+        def orient_energy(q_inner):
+            p_cam, z_cam = camera_frames(robot, q_inner)
+            window = win_ops.with_inner(win, q_inner)._replace(kin=kin._replace(p_cam=p_cam, z_cam=z_cam))
+            return params.weights.orient * orientation(window, ctx)
+
+        g_orient = jax.grad(orient_energy)(q_in)
+        J_p = jax.vmap(jacobians.position_jacobian, (None, 0))(robot, q_in)
+        N = jax.vmap(jacobians.nullspace_projector, (0, None))(J_p, params.damping)
+        in_ns = jnp.abs(kin.phi_cam - params.d_star) < params.eps_pos
+        projected = jnp.einsum("wij,wj->wi", N, g_orient)
+        g = g_total + jnp.where(in_ns[:, None], projected - g_orient, 0.0)
+        return g, total, parts, in_ns
+    values, pullback, (parts, e_dist) = jax.vjp(energies, q_in, has_aux=True)
     if use_ns:
         (grads,) = jax.vmap(pullback)(jnp.eye(2, dtype=values.dtype))
         g_total, g_orient = grads[0], grads[1]
@@ -223,19 +250,29 @@ def _check_path(q_path, robot: Robot, config: ReplanConfig) -> np.ndarray:
     return np.clip(q, lo, hi)
 
 
+CHECK_CHUNK = 65536  # points per SDF call of check_sdf: bounds its memory (a big network's activations)
+
+
 def check_sdf(sdf, q_path, robot: Robot) -> None:
     """ValueError if phi does not map (N, 3) -> (N,) or is not finite at the path's camera positions
-    and collision spheres (the points the replanner will query)."""
+    and collision spheres (the points the replanner will query). The points are queried in chunks of
+    `CHECK_CHUNK`, so that a batch of many paths does not need the network's activations for all of
+    them at once."""
     q = jnp.asarray(q_path, robot.lower.dtype).reshape(-1, robot.n_dof)
     p = jax.vmap(fk.camera_position, (None, 0))(robot, q)
     c = jax.vmap(fk.sphere_centers, (None, 0))(robot, q).reshape(-1, 3)
     for name, x in (("camera positions", p), ("collision sphere centres", c)):
-        try:
-            phi = np.asarray(sdf(x))
-        except Exception as err:  # any failure of a user function, reported with context
-            raise ValueError(f"sdf failed on {x.shape[0]} points of shape (N, 3) ({name}): {err}") from err
-        if phi.shape != (x.shape[0],):
-            raise ValueError(f"sdf must map points (N, 3) to values (N,); got {phi.shape} for {x.shape} ({name})")
+        parts = []
+        for lo in range(0, x.shape[0], CHECK_CHUNK):
+            xc = x[lo : lo + CHECK_CHUNK]
+            try:
+                phi = np.asarray(sdf(xc))
+            except Exception as err:  # any failure of a user function, reported with context
+                raise ValueError(f"sdf failed on {xc.shape[0]} points of shape (N, 3) ({name}): {err}") from err
+            if phi.shape != (xc.shape[0],):
+                raise ValueError(f"sdf must map points (N, 3) to values (N,); got {phi.shape} for {xc.shape} ({name})")
+            parts.append(phi)
+        phi = np.concatenate(parts)
         bad = ~np.isfinite(phi)
         if bad.any():
             i = int(np.argmax(bad))
