@@ -110,9 +110,7 @@ def execute_path(
     state = None
 
     def current_sdf():
-        obs = observed.points()
-        nrm = np.asarray(online_map.map.normals(obs)) if len(obs) else np.zeros((0, 3))
-        pts, nrm, _, _ = current_surface(obs, nrm, *prior_surface, config.replace_radius, config.surface_size)
+        pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), *prior_surface, config.replace_radius, config.surface_size)
         return surface_sdf(pts, nrm, config.surface_tau)
 
     if replan:

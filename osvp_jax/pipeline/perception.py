@@ -8,6 +8,8 @@ object is the largest cluster of what is left (connected components of the radiu
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
@@ -23,51 +25,80 @@ class PerceptionError(ValueError):
     """The object could not be found or modelled (the trial fails with this reason)."""
 
 
-def scene_points(frame: Frame, config: PerceptionConfig, robot_spheres=None) -> np.ndarray:
-    """World points (N, 3) of `frame` that are neither table nor robot (robot_spheres: (centres (S, 3),
-    radii (S,)) at the frame's configuration, or None)."""
-    p, _ = backproject(frame)
+def _scene_keep(p: np.ndarray, config: PerceptionConfig, robot_spheres=None) -> np.ndarray:
     keep = p[:, 2] > config.table_height + config.above_table
     if robot_spheres is not None and len(p):
         c, r = (np.asarray(a, np.float64) for a in robot_spheres)
         d = np.linalg.norm(p[:, None, :] - c[None], axis=-1) - r[None]
         keep &= d.min(axis=1) > config.self_margin
-    return p[keep]
+    return keep
+
+
+def scene_points(frame: Frame, config: PerceptionConfig, robot_spheres=None) -> np.ndarray:
+    """World points (N, 3) of `frame` that are neither table nor robot (robot_spheres: (centres (S, 3),
+    radii (S,)) at the frame's configuration, or None)."""
+    p, _ = backproject(frame)
+    return p[_scene_keep(p, config, robot_spheres)]
+
+
+def _largest_component(points: np.ndarray, radius: float) -> np.ndarray:
+    n = len(points)
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    return label == np.bincount(label).argmax()
 
 
 def largest_cluster(points: np.ndarray, radius: float) -> np.ndarray:
     """The points (M, 3) of the largest connected component of the graph 'closer than radius'."""
-    if len(points) == 0:
-        return points
-    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
-    n = len(points)
-    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
-    return points[label == np.bincount(label).argmax()]
+    return points if len(points) == 0 else points[_largest_component(points, radius)]
+
+
+def object_mask(frame: Frame, config: PerceptionConfig, robot_spheres=None, min_points: int = 30) -> np.ndarray:
+    """(H, W) bool: the pixels on the object (the largest cluster of what is neither table nor robot);
+    PerceptionError when the frame shows no object."""
+    p, _ = backproject(frame)
+    keep = _scene_keep(p, config, robot_spheres)
+    idx = np.flatnonzero(keep)
+    if len(idx):
+        idx = idx[_largest_component(p[idx], config.cluster_radius)]
+    if len(idx) < min_points:
+        raise PerceptionError(
+            f"the initial frame shows no object above the table: {len(idx)} points in the largest cluster "
+            f"(need {min_points}); the camera may look past the object or be too close to it"
+        )
+    mask = np.zeros(frame.valid().sum(), bool)
+    mask[idx] = True
+    out = np.zeros(frame.valid().shape, bool)
+    out[frame.valid()] = mask
+    return out
 
 
 def object_points(frame: Frame, config: PerceptionConfig, robot_spheres=None, min_points: int = 30) -> np.ndarray:
     """The object's points in `frame` [m]; PerceptionError when the frame shows no object."""
-    pts = largest_cluster(scene_points(frame, config, robot_spheres), config.cluster_radius)
-    if len(pts) < min_points:
-        raise PerceptionError(
-            f"the initial frame shows no object above the table: {len(pts)} points in the largest cluster "
-            f"(need {min_points}); the camera may look past the object or be too close to it"
-        )
-    return pts
+    return backproject(segmented(frame, object_mask(frame, config, robot_spheres, min_points)))[0]
 
 
-def object_region(points: np.ndarray, T_world_cam: np.ndarray, config: PerceptionConfig) -> Region:
-    """An axis-aligned box around the object seen from one view: the visible points, the same points
-    mirrored through the farthest visible depth along the horizontal viewing direction (the unseen
-    back, as deep as the object is wide), down to the table, plus `region_margin`."""
+def segmented(frame: Frame, mask: np.ndarray) -> Frame:
+    """The frame with its depth kept only on `mask` (the rest invalid: free space for the SDF)."""
+    return dataclasses.replace(frame, depth=np.where(mask, np.asarray(frame.depth), 0.0).astype(np.float32))
+
+
+def mirrored_points(points: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """The visible points mirrored through their farthest depth along the horizontal viewing
+    direction: the unseen back, assumed as deep as the visible part (the symmetry prior of fit_prior)."""
     view = points.mean(0) - np.asarray(T_world_cam, np.float64)[:3, 3]
     view[2] = 0.0
     n = np.linalg.norm(view)
     a = view / n if n > 1e-6 else np.array([1.0, 0.0, 0.0])
     t = points @ a
-    mirrored = points + (2.0 * (t.max() - t))[:, None] * a
-    allp = np.concatenate([points, mirrored])
+    return points + (2.0 * (t.max() - t))[:, None] * a
+
+
+def object_region(points: np.ndarray, T_world_cam: np.ndarray, config: PerceptionConfig) -> Region:
+    """An axis-aligned box around the object seen from one view: the visible points and their mirror
+    image (`mirrored_points`), down to the table, plus `region_margin`."""
+    allp = np.concatenate([points, mirrored_points(points, T_world_cam)])
     lo = allp.min(0) - config.region_margin
     hi = allp.max(0) + config.region_margin
     lo[2] = config.table_height + config.above_table / 2  # the table is not the object
@@ -79,28 +110,53 @@ def object_region(points: np.ndarray, T_world_cam: np.ndarray, config: Perceptio
     return Region(tuple((lo + hi) / 2), tuple((hi - lo) / 2))
 
 
-def prior_from_map(prior_map: SDFMap, voxel_size: float, mesh_voxel: float) -> Prior:
+def prior_from_map(prior_map: SDFMap, voxel_size: float, mesh_voxel: float, evidence=None,
+                   evidence_radius: float = 0.03) -> Prior:  # fmt: skip
     """The planner's M_p from the SDF stage: surface points and normals of the voxelized phi and its
-    marching-cubes mesh (Sec. IV-B); centre = the mesh's bounding-box centre."""
+    marching-cubes mesh (Sec. IV-B); centre = the mesh's bounding-box centre. With `evidence` (E, 3),
+    the visible points and their assumed back, surface points farther than evidence_radius [m] from
+    all of them are dropped: the network's guesses where the frame says nothing (region corners
+    outside the view) are not planned for."""
     try:
         mesh = prior_map.mesh(voxel_size=mesh_voxel)
     except ValueError as err:
         raise PerceptionError(f"the prior M_p has no surface: {err}") from err
     vox = prior_map.voxelize(voxel_size=voxel_size)
-    if len(vox.surface_points) < 10:
-        raise PerceptionError(f"the prior M_p has only {len(vox.surface_points)} surface voxels")
-    return Prior(vox.surface_points, vox.surface_normals, mesh, mesh.bounds.mean(axis=0))
+    pts, nrm = vox.surface_points, vox.surface_normals
+    if evidence is not None and len(pts):
+        d, _ = cKDTree(np.asarray(evidence, np.float64)).query(pts, distance_upper_bound=evidence_radius)
+        pts, nrm = pts[np.isfinite(d)], nrm[np.isfinite(d)]
+    if len(pts) < 10:
+        raise PerceptionError(f"the prior M_p has only {len(pts)} surface voxels near the observed object")
+    center = (pts.min(0) + pts.max(0)) / 2
+    return Prior(pts, nrm, mesh, center)
+
+
+def point_normals(points: np.ndarray, viewpoint: np.ndarray, k: int = 10) -> np.ndarray:
+    """Unit normals (N, 3) of a point cloud (N, 3) by PCA of each point's k nearest neighbours (the
+    direction of least variance), oriented toward the viewpoint (3,) that saw them."""
+    n = len(points)
+    if n == 0:
+        return np.zeros((0, 3))
+    k = min(k, n)
+    _, idx = cKDTree(points).query(points, k=k)
+    nb = points[idx.reshape(n, k)] - points[idx.reshape(n, k)].mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    normal = vecs[:, :, 0]
+    flip = np.einsum("ij,ij->i", normal, np.asarray(viewpoint) - points) < 0
+    return np.where(flip[:, None], -normal, normal)
 
 
 class ObservedPoints:
-    """The surface points observed so far, one per voxel (insertion order), for the replanner's
-    blend of the online map with the prior and for the fused point cloud."""
+    """The surface points observed so far, one per voxel (insertion order) with PCA normals, for the
+    replanner's surface estimate and for the fused point cloud."""
 
     def __init__(self, region: Region, config: PerceptionConfig):
         self.region = region
         self.config = config
         self._keys: dict[tuple, int] = {}
         self._points: list[np.ndarray] = []
+        self._normals: list[np.ndarray] = []
         self.all_points: list[np.ndarray] = []  # every object point of every frame (the fused cloud)
 
     def add(self, frame: Frame) -> int:
@@ -108,12 +164,14 @@ class ObservedPoints:
         p, _ = backproject(frame)
         p = p[self.region.contains(p)]
         self.all_points.append(p.astype(np.float32))
+        normals = point_normals(p, np.asarray(frame.T_world_cam)[:3, 3])
         keys = np.floor(p / self.config.observed_voxel).astype(np.int64)
         new = 0
-        for key, point in zip(map(tuple, keys), p):
+        for key, point, normal in zip(map(tuple, keys), p, normals):
             if key not in self._keys:
                 self._keys[key] = len(self._points)
                 self._points.append(point)
+                self._normals.append(normal)
                 new += 1
         return new
 
@@ -123,6 +181,10 @@ class ObservedPoints:
     def points(self) -> np.ndarray:
         """The observed surface points, one per voxel (M, 3) [m]."""
         return np.asarray(self._points, np.float64).reshape(-1, 3)
+
+    def normals(self) -> np.ndarray:
+        """Their unit normals (M, 3), toward the camera that first saw them."""
+        return np.asarray(self._normals, np.float64).reshape(-1, 3)
 
     def cloud(self) -> np.ndarray:
         return np.concatenate(self.all_points) if self.all_points else np.zeros((0, 3), np.float32)

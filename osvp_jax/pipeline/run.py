@@ -22,7 +22,9 @@ from osvp_jax.frames import Frame
 from osvp_jax.path import JointPath, PosePath, bridge_jumps, densify, solve_joint_path
 from osvp_jax.pipeline.config import PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
-from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_points, object_region, prior_from_map
+from osvp_jax.frames import backproject
+from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_mask, object_region, prior_from_map
+from osvp_jax.pipeline.perception import mirrored_points, segmented
 from osvp_jax.planner import Prior, ViewPlan, plan_views
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior
 
@@ -106,17 +108,19 @@ def run_pipeline(
     _progress(progress, "initial frame")
     frame0 = capture(q_start, 0.0)
     spheres = (np.asarray(robot.sphere_centers(q_start)), np.asarray(robot.sphere_radii))
-    pts = object_points(frame0, pc, spheres)
-    region = object_region(pts, frame0.T_world_cam, pc)
+    object_frame = segmented(frame0, object_mask(frame0, pc, spheres))
+    visible = backproject(object_frame)[0]
+    region = object_region(visible, frame0.T_world_cam, pc)
     timings["perception"] = time.perf_counter() - t_start
 
     _progress(progress, "prior M_p")
     t0 = time.perf_counter()
-    try:
-        prior_map = fit_prior(frame0, config.sdf, k_prior, region=region)
+    try:  # the prior's own region: the object's visible points and their assumed back, tight
+        prior_map = fit_prior(object_frame, config.sdf, k_prior)
     except BadFrameError as err:
         raise PerceptionError(f"the prior could not be fitted: {err}") from err
-    prior = prior_from_map(prior_map, config.prior_voxel, config.mesh_voxel)
+    evidence = np.concatenate([visible, mirrored_points(visible, frame0.T_world_cam)])
+    prior = prior_from_map(prior_map, config.prior_voxel, config.mesh_voxel, evidence)
     timings["prior"] = time.perf_counter() - t0
 
     online = OnlineMap(region, config.sdf, k_map)
