@@ -30,6 +30,8 @@ class JointPathConfig:
     ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=20)  # per warm-started waypoint
     retry_ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=40)  # for the multi-seed retries
     n_retry_seeds: int = 24
+    branch_choice: bool = True  # pick each waypoint's IK branch by dynamic programming (see select_branches)
+    n_branch_seeds: int = 16  # random seeds per waypoint for the branch choice (plus the views' solutions)
     max_joint_step: float = 0.3  # [rad] largest |q_i - q_{i-1}| accepted between waypoints
     seed: int = 0
 
@@ -128,6 +130,8 @@ def solve_joint_path(
                 continue  # the scan's own solution is still the nearest
             k = int(np.flatnonzero(rok[r])[j])
             q[i], pos[i], rot[i], good[i] = rq[r, k], float(res.position_error[r, k]), float(res.rotation_error[r, k]), True
+    if config.branch_choice:
+        q, pos, rot, good = select_branches(robot, path, q_start, q, pos, rot, good, hints, config, retry_weights)
     step = jumps(q)
     success = good & (step <= config.max_joint_step)
     n_fail = int((~success).sum())
@@ -137,6 +141,48 @@ def solve_joint_path(
         f"index {int(np.flatnonzero(~success)[0])}")
     return JointPath(q=q, position_error=pos, rotation_error=rot, success=success,
                      max_joint_step=float(step.max()), message=msg)
+
+
+def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: JointPathConfig, weights):
+    """Re-choose every waypoint's IK solution among several branches so that the whole path jumps least.
+
+    Each pose is solved from the views' own solutions and `n_branch_seeds` random seeds at once
+    (batched); the scan's solution is kept as one more candidate, so the result is never worse.
+    Dynamic programming (Viterbi) then picks one candidate per waypoint minimizing
+    sum_i ||q_i - q_{i-1}||^2 + 100 [max_j |q_ij - q_{i-1,j}| > max_joint_step] + 50 e_pos,i + 5 e_rot,i
+    ([m], [rad]) from q_start: a branch that runs into a joint limit later is avoided early, and a pose
+    missed by a few millimetres is preferred to a reconfiguration (a jump the robot would make by a
+    large detour)."""
+    K = len(q)
+    dtype = robot.lower.dtype
+    rand = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed + 1), config.n_branch_seeds), np.float64)
+    seeds = np.concatenate([hints, rand])
+    m = _bucket(K)
+    padk = lambda x: np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])  # noqa: E731
+    res = ik_core.solve_seeds(robot, jnp.asarray(padk(path.p_world), dtype), jnp.asarray(padk(path.R_world_cam), dtype),
+                              jnp.asarray(seeds, dtype), jnp.zeros((m, robot.n_dof), dtype), weights, config.retry_ik)  # fmt: skip
+    cq = np.concatenate([q[:, None], np.asarray(res.q, np.float64)[:K]], axis=1)  # (K, C, n)
+    cok = np.concatenate([good[:, None], np.asarray(res.success)[:K]], axis=1)
+    cpos = np.concatenate([pos[:, None], np.asarray(res.position_error, np.float64)[:K]], axis=1)
+    crot = np.concatenate([rot[:, None], np.asarray(res.rotation_error, np.float64)[:K]], axis=1)
+
+    def pair(a, b):  # (Ca, n), (Cb, n) -> (Ca, Cb)
+        d = b[None] - a[:, None]
+        return np.sum(d * d, -1) + 100.0 * (np.abs(d).max(-1) > config.max_joint_step)
+
+    unary = np.where(cok, 0.0, 50.0 * cpos + 5.0 * crot)
+    cost = pair(np.asarray(q_start)[None], cq[0])[0] + unary[0]
+    back = np.zeros(cq.shape[:2], int)
+    for i in range(1, K):
+        total = cost[:, None] + pair(cq[i - 1], cq[i])
+        back[i] = np.argmin(total, axis=0)
+        cost = total[back[i], np.arange(cq.shape[1])] + unary[i]
+    pick = np.zeros(K, int)
+    pick[-1] = int(np.argmin(cost))
+    for i in range(K - 1, 0, -1):
+        pick[i - 1] = back[i, pick[i]]
+    r = np.arange(K)
+    return cq[r, pick], cpos[r, pick], crot[r, pick], cok[r, pick]
 
 
 def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
