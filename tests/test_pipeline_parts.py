@@ -120,3 +120,12 @@ def test_padded_length_covers_every_window(n):
     m = padded_length(n, window=20, stride=10)
     assert m % 256 == 0 and m >= n
     assert max(range(0, n, 10)) + 20 <= m
+
+
+def test_point_normals_are_outward_on_a_sphere():
+    from osvp_jax.pipeline.perception import point_normals
+
+    pts, u = _sphere_points(np.zeros(3), 0.05, 3000)
+    seen = u[:, 0] > 0.3  # the half a camera on +x sees
+    n = point_normals(pts[seen], np.array([0.4, 0.0, 0.0]))
+    assert np.sum(n * u[seen], axis=1).min() > 0.95

@@ -86,12 +86,14 @@ def execute_path(
     d_star: float,
     table_height: float = 0.0,
     replan: bool = True,
+    frozen: np.ndarray | None = None,
     t0: float = 0.0,
     progress: Callable[[int, int], None] | None = None,
 ) -> Execution:
     """Execute q_path (N, 7) [rad] from its first waypoint (where the camera already is and whose frame
     M_c has already seen). prior_surface: M_p's surface points and outward normals (N, 3) each, the
-    fallback where nothing has been observed (see `osvp_jax.pipeline.blend`)."""
+    fallback where nothing has been observed (see `osvp_jax.pipeline.blend`). frozen (N,) bool:
+    waypoints the replanner leaves as they are (the joint-space bridges of IK branch switches)."""
     q_path = np.asarray(q_path, np.float64)
     n = len(q_path)
     rc = config.replan
@@ -101,7 +103,11 @@ def execute_path(
     params = ReplanParams(
         d_star=d_star, table_height=table_height, bound_center=np.asarray(region.center, np.float32),
         bound_radius=float(np.linalg.norm(region.half_extent)),
+        frozen=np.concatenate([np.zeros(n, bool) if frozen is None else np.asarray(frozen, bool),
+                               np.ones(n_pad - n, bool)]),
     )  # fmt: skip
+    w = params.weights
+    params = params.with_weights(ten=w.ten * config.smoothness_scale, curv=w.curv * config.smoothness_scale)
     timings = {"replan": 0.0, "map_update": 0.0, "capture": 0.0}
     messages: list[str] = []
     e_dist = np.full(n, np.nan)

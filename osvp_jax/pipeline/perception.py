@@ -111,12 +111,13 @@ def object_region(points: np.ndarray, T_world_cam: np.ndarray, config: Perceptio
 
 
 def prior_from_map(prior_map: SDFMap, voxel_size: float, mesh_voxel: float, evidence=None,
-                   evidence_radius: float = 0.03) -> Prior:  # fmt: skip
+                   evidence_radius: float = 0.03, table_height: float | None = None) -> Prior:  # fmt: skip
     """The planner's M_p from the SDF stage: surface points and normals of the voxelized phi and its
     marching-cubes mesh (Sec. IV-B); centre = the mesh's bounding-box centre. With `evidence` (E, 3),
     the visible points and their assumed back, surface points farther than evidence_radius [m] from
     all of them are dropped: the network's guesses where the frame says nothing (region corners
-    outside the view) are not planned for."""
+    outside the view) are not planned for. With table_height, the downward-facing points within 2 cm
+    of the table (the underside the object stands on, never seen nor reachable) are dropped too."""
     try:
         mesh = prior_map.mesh(voxel_size=mesh_voxel)
     except ValueError as err:
@@ -126,6 +127,9 @@ def prior_from_map(prior_map: SDFMap, voxel_size: float, mesh_voxel: float, evid
     if evidence is not None and len(pts):
         d, _ = cKDTree(np.asarray(evidence, np.float64)).query(pts, distance_upper_bound=evidence_radius)
         pts, nrm = pts[np.isfinite(d)], nrm[np.isfinite(d)]
+    if table_height is not None:
+        keep = ~((pts[:, 2] < table_height + 0.02) & (nrm[:, 2] < -0.5))
+        pts, nrm = pts[keep], nrm[keep]
     if len(pts) < 10:
         raise PerceptionError(f"the prior M_p has only {len(pts)} surface voxels near the observed object")
     center = (pts.min(0) + pts.max(0)) / 2

@@ -120,7 +120,7 @@ def run_pipeline(
     except BadFrameError as err:
         raise PerceptionError(f"the prior could not be fitted: {err}") from err
     evidence = np.concatenate([visible, mirrored_points(visible, frame0.T_world_cam)])
-    prior = prior_from_map(prior_map, config.prior_voxel, config.mesh_voxel, evidence)
+    prior = prior_from_map(prior_map, config.prior_voxel, config.mesh_voxel, evidence, table_height=pc.table_height)
     timings["prior"] = time.perf_counter() - t0
 
     online = OnlineMap(region, config.sdf, k_map)
@@ -147,7 +147,9 @@ def run_pipeline(
         messages.append(f"initial path IK: {joint_path.message}")
     if joint_path.success.mean() < 0.5:
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
-    q_initial, _ = bridge_jumps(joint_path.q, config.max_joint_step)
+    q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
+    # the bridges and 2 waypoints on each side stay as planned: a reconfiguration has no pose to fix
+    frozen = np.convolve(~original, np.ones(5), mode="same") > 0
     if len(q_initial) > len(joint_path.q):
         messages.append(f"{len(q_initial) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
     timings["path_ik"] = time.perf_counter() - t0
@@ -156,7 +158,7 @@ def run_pipeline(
     t0 = time.perf_counter()
     execution = execute_path(
         q_initial, robot, capture, online, observed, (prior.surface_points, prior.surface_normals), config.execution,
-        d_star=config.d_star, table_height=pc.table_height, replan=replan,
+        d_star=config.d_star, table_height=pc.table_height, replan=replan, frozen=frozen,
         progress=None if progress is None else (lambda d, n: progress("execution", d, n)),
     )  # fmt: skip
     messages += list(execution.messages)

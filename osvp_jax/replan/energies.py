@@ -66,7 +66,8 @@ class ReplanParams:
     skip exact SDF queries at far collision spheres; coverage_points (M, 3) [m] / coverage_weights (M,)
     under-observed surface points and how much each is wanted (weight 0 pads); coverage_sigma [m]
     width of the standoff band and coverage_cos_fov the cosine of the half field of view of the
-    coverage view score.
+    coverage view score; frozen (N,) bool marks waypoints the optimizer must not move (e.g. a
+    reconfiguration between IK branches; the default (1,) False freezes none).
     """
 
     weights: Weights = Weights()
@@ -84,6 +85,7 @@ class ReplanParams:
     coverage_weights: jax.Array = dataclasses.field(default_factory=lambda: np.zeros((1,), np.float32))
     coverage_sigma: float | jax.Array = 0.05
     coverage_cos_fov: float | jax.Array = 0.82  # cos(35 deg)
+    frozen: jax.Array = dataclasses.field(default_factory=lambda: np.zeros((1,), bool))
 
     def replace(self, **changes) -> ReplanParams:
         return dataclasses.replace(self, **changes)

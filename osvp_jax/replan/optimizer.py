@@ -178,9 +178,10 @@ def _make_step(config: ReplanConfig, optimizer: optax.GradientTransformation):
         start = state.start
         g, energy, parts, in_ns = window_gradient(q, start, sdf, robot, params, config)
         index = start + jnp.arange(w)
-        active = jnp.ones((w,), bool)
+        # waypoints flagged in params.frozen (default: none) are not moved
+        active = ~jnp.take(jnp.asarray(params.frozen, bool), index, mode="fill", fill_value=False)
         if config.fix_endpoints:
-            active = (index != 0) & (index != n_wp - 1)
+            active = active & (index != 0) & (index != n_wp - 1)
         finite = jnp.isfinite(energy) & jnp.all(jnp.isfinite(g))
         g = jnp.where(finite & active[:, None], g, 0.0)
         updates, opt_new = optimizer.update(win_ops.embed(g, start, n_wp), state.opt_state, q)
