@@ -186,7 +186,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             os.environ["OSVP_JAX_OBJECTS"] = str(Path(args.objects).resolve())  # workers inherit it
         trial_fn = functools.partial(experiment.campaign_trial, config=_trial_config(args))
         result = campaign.run_campaign(objects, methods, args.trials, args.out, trial_fn, workers=args.workers,
-                                       progress=not args.quiet, retry_failed=args.retry_failed)  # fmt: skip
+                                       progress=not args.quiet, retry_failed=args.retry_failed,
+                                       compile_cache_dir=args.compile_cache)  # fmt: skip
     except ValueError as err:
         print(f"osvp-jax bench: {err}", file=sys.stderr)
         return 2
@@ -259,6 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="osvp_bench", metavar="DIR", help="output folder (default: osvp_bench)")
     bench.add_argument("--workers", type=int, default=1, metavar="N", help="trials run in parallel processes")
     bench.add_argument("--retry-failed", action="store_true", help="rerun the trials recorded as failed")
+    bench.add_argument("--compile-cache", metavar="DIR", help="JAX compilation cache the workers share "
+                       "(default: DIR/.jax_cache)")  # fmt: skip
     bench.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
     bench.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
     bench.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -159,7 +159,7 @@ def nan_metrics(config: TrialConfig) -> dict:
 
 def run_trial(
     obj, method: str = "ours", seed: int = 0, out_dir=None, config: TrialConfig = TrialConfig(), *,
-    progress: Callable | None = None, plots: bool = True,
+    progress: Callable | None = None, plots: bool = True, meshes: bool = True,
 ) -> TrialOutcome:  # fmt: skip
     """One trial: load the object (a name, a mesh file or a WorldObject), draw the initial view from
     `seed`, run `method`, compute the metrics and, with out_dir, write metrics.json, trajectory.npz,
@@ -174,7 +174,7 @@ def run_trial(
     t0 = time.perf_counter()
     try:
         scene = world.make_scene(obj)
-        if out is not None:
+        if out is not None and meshes:
             scene.object_mesh_world.export(out / "object_world.ply")
         robot = scene.robot
         q_start = initial_configuration(scene, robot, seed, config)
@@ -191,14 +191,15 @@ def run_trial(
     gt = world.GroundTruth.from_scene(scene)
     m = compute_metrics(result, gt, camera, config, seed)
     if out is not None:
-        write_outputs(out, result, m, robot, gt, config, plots=plots)
+        write_outputs(out, result, m, robot, gt, config, plots=plots, meshes=meshes)
     del t0
     return TrialOutcome(name, method, seed, "ok", "", m, result)
 
 
 def campaign_trial(obj: str, method: str, seed: int, trial_dir, config: TrialConfig = TrialConfig()) -> dict:
-    """The trial function of `osvp_jax.campaign.run_campaign`: run_trial writing into trial_dir, as a row."""
-    return run_trial(obj, method, seed, trial_dir, config, plots=False).row()
+    """The trial function of `osvp_jax.campaign.run_campaign`: run_trial writing metrics.json and
+    trajectory.npz into trial_dir (no meshes, no plots: a campaign has hundreds of trials), as a row."""
+    return run_trial(obj, method, seed, trial_dir, config, plots=False, meshes=False).row()
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -206,7 +207,8 @@ def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(clean, indent=2) + "\n")
 
 
-def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config: TrialConfig, plots: bool = True):
+def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config: TrialConfig, plots: bool = True,
+                  meshes: bool = True):  # fmt: skip
     """metrics.json, trajectory.npz, reconstruction.ply (and the plots) into `out`."""
     ex = result.execution
     T_init = np.asarray(robot.camera_pose(ex.q_initial), np.float64)
@@ -216,7 +218,7 @@ def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config:
         frame_time=ex.frame_time, e_dist_model=ex.e_dist_model, e_orient_model=ex.e_orient_model,
         views_T_world_cam=result.plan.T_world_cam,
     )  # fmt: skip
-    if result.reconstruction is not None:
+    if meshes and result.reconstruction is not None:
         result.reconstruction.export(out / "reconstruction.ply")
     _write_json(out / "metrics.json", {**m, "status": "ok", "reason": "", "method": result.method,
                                        "timings_s": result.timings, "messages": list(result.messages)})  # fmt: skip

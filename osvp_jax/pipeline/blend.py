@@ -4,7 +4,7 @@ set of oriented surface points.
 
     S      = observed points (normals from M_c)  U  prior surface points farther than r_replace from them
     d(x)   = min_j ||x - s_j||, differentiated as sum_j w_j ||x - s_j|| with w = softmax(-||x - s_j|| / tau)
-    phi(x) = sign(sum_j w_j n_j . (x - s_j)) d(x)
+    phi(x) = sign(sum_j w_j n_j . (x - s_j)) d(x)   (negative only inside the object's box)
 
 (the value is the exact nearest distance; its gradient is that of the softmax-weighted distance, so
 the normal turns smoothly between neighbouring points instead of jumping).
@@ -30,25 +30,30 @@ from osvp_jax.replan.analytic_sdf import safe_norm
 FAR = 1e3  # [m] where padding points sit
 
 
-def _surface_phi(points, normals, tau, x):
+def _surface_phi(points, normals, tau, lo, hi, x):
     d = safe_norm(x[:, None, :] - points[None])  # (N, P)
     w = jax.nn.softmax(-d / tau, axis=1)
     soft = jnp.sum(w * d, axis=1)
     dist = jnp.min(d, axis=1) + (soft - jax.lax.stop_gradient(soft))  # value: nearest; gradient: smooth
     side = jnp.sum(w * jnp.einsum("pk,npk->np", normals, x[:, None, :] - points[None]), axis=1)
-    return jnp.where(side < 0, -dist, dist)
+    inside_box = jnp.all((x >= lo) & (x <= hi), axis=1)  # only points in the object's box can be inside it
+    return jnp.where((side < 0) & inside_box, -dist, dist)
 
 
-def surface_sdf(points, normals, tau: float = 0.005) -> Partial:
+def surface_sdf(points, normals, tau: float = 0.005, box=None) -> Partial:
     """phi: (N, 3) -> (N,) [m], the signed smooth distance to oriented points (P, 3) with unit normals
-    (P, 3) (module docstring); a pytree-callable, so new points never recompile."""
+    (P, 3) (module docstring); a pytree-callable, so new points never recompile. box = (lo (3,),
+    hi (3,)) [m]: a box that contains the object; outside it phi is never negative (a stray point
+    with a wrong normal cannot make a far camera 'inside'). Default: unbounded."""
     pts = jnp.asarray(points, jnp.float32)
     nrm = jnp.asarray(normals, jnp.float32)
     if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
         raise ValueError(f"points and normals must both have shape (P, 3), got {pts.shape} and {nrm.shape}")
     if not tau > 0:
         raise ValueError(f"tau must be > 0 m, got {tau}")
-    return Partial(_surface_phi, pts, nrm, jnp.asarray(tau, jnp.float32))
+    lo, hi = (np.full(3, -np.inf), np.full(3, np.inf)) if box is None else box
+    return Partial(_surface_phi, pts, nrm, jnp.asarray(tau, jnp.float32), jnp.asarray(lo, jnp.float32),
+                   jnp.asarray(hi, jnp.float32))  # fmt: skip
 
 
 def thin(points: np.ndarray, n: int) -> np.ndarray:

@@ -35,6 +35,7 @@ class ExecutionConfig:
         window=20, stride=10, iters_per_window=40, energy=EnergyConfig(sphere_queries=32, normal_gradient=False)
     )
     learning_rate: float = 1e-3  # eta of Eq. (11)
+    max_step_growth: float = 3.0  # a window update is dropped if it makes a camera step this much longer
     smoothness_scale: float = 1.0  # multiplies the paper's tension and curvature weights (3.0, 1.5)
     max_gradient_norm: float | None = 20.0  # clip |dE/dq| of a window step: at most eta * 20 rad per step
     capture_spacing: float = 0.06  # [m]

@@ -69,6 +69,14 @@ def padded_length(n: int, window: int, stride: int) -> int:
     return -(-need // 256) * 256
 
 
+def _smooth_enough(robot, q_old, q_new, start: int, window: int, growth: float) -> bool:
+    """True if no camera step of the window (and into it from the waypoint before) after the update is
+    longer than `growth` x the longest step there before it (and 1 cm)."""
+    lo, hi = max(start - 1, 0), min(start + window + 1, len(q_old))
+    step = lambda q: np.linalg.norm(np.diff(np.asarray(robot.camera_pose(q[lo:hi]))[:, :3, 3], axis=0), axis=1)  # noqa: E731
+    return bool(step(q_new).max() <= growth * max(step(q_old).max(), 0.01))
+
+
 def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
@@ -117,7 +125,7 @@ def execute_path(
 
     def current_sdf():
         pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), *prior_surface, config.replace_radius, config.surface_size)
-        return surface_sdf(pts, nrm, config.surface_tau)
+        return surface_sdf(pts, nrm, config.surface_tau, box=(region.lo, region.hi))
 
     if replan:
         # init checks the path and builds the state; its SDF check runs at every collision sphere of
@@ -131,7 +139,7 @@ def execute_path(
     frames_i, frames_T, frames_t = [], [], []
     executed = [q_path[0]]
     poses = [T_exec[0]]
-    n_rejected = 0
+    n_rejected = n_unsmooth = 0
     for k, start in enumerate(range(0, n, rc.stride)):
         if replan:
             t_r = time.perf_counter()
@@ -146,7 +154,10 @@ def execute_path(
                 state = state._replace(n_rejected=state.n_rejected * 0)
             q_new = np.asarray(state.q, np.float64)
             q_new[:start] = q_work[:start]  # executed waypoints never move
-            q_work = q_new
+            if _smooth_enough(robot, q_work, q_new, start, rc.window, config.max_step_growth):
+                q_work = q_new
+            else:
+                n_unsmooth += 1  # the window's update would make the camera jump: keep the path as it was
             ed, eo = rp.errors(q_work, sdf, robot, d_star)
             stop = min(start + rc.stride, n)
             e_dist[start:stop] = np.asarray(ed)[start:stop]
@@ -180,6 +191,8 @@ def execute_path(
             progress(stop, n)
     if n_rejected:
         messages.append(f"{n_rejected} replanning windows had a non-finite step (not applied)")
+    if n_unsmooth:
+        messages.append(f"{n_unsmooth} replanning windows were not applied: the camera would have jumped")
     return Execution(
         q=np.asarray(executed), T_world_cam=np.asarray(poses), q_initial=q_path,
         frame_index=np.asarray(frames_i, int), frame_T_world_cam=np.asarray(frames_T).reshape(-1, 4, 4),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import trimesh
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -127,6 +128,11 @@ def prior_from_map(prior_map: SDFMap, voxel_size: float, mesh_voxel: float, evid
     if evidence is not None and len(pts):
         d, _ = cKDTree(np.asarray(evidence, np.float64)).query(pts, distance_upper_bound=evidence_radius)
         pts, nrm = pts[np.isfinite(d)], nrm[np.isfinite(d)]
+    if len(pts):  # orient the normals like the closed marching-cubes mesh's nearest faces (outward)
+        _, _, face = trimesh.proximity.closest_point(mesh, pts)
+        n_face = mesh.face_normals[face]
+        dot = np.einsum("ij,ij->i", nrm, n_face)
+        nrm = np.where((dot < 0.3)[:, None], n_face, nrm)
     if table_height is not None:
         keep = ~((pts[:, 2] < table_height + 0.02) & (nrm[:, 2] < -0.5))
         pts, nrm = pts[keep], nrm[keep]

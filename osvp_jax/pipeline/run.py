@@ -78,6 +78,17 @@ class PipelineResult:
     messages: tuple[str, ...]
 
 
+def freeze_short_runs(frozen: np.ndarray, min_run: int) -> np.ndarray:
+    """frozen (N,) bool with every run of unfrozen waypoints shorter than min_run frozen as well: a
+    few free waypoints between fixed ones would be pulled alone toward the surface and spike."""
+    out = np.asarray(frozen, bool).copy()
+    edges = np.flatnonzero(np.diff(np.concatenate([[1], out.astype(int), [1]])))
+    for a, b in zip(edges[::2], edges[1::2]):  # [a, b) runs of False
+        if b - a < min_run:
+            out[a:b] = True
+    return out
+
+
 def _progress(progress, stage, done=None, total=None):
     if progress is not None:
         progress(stage, done, total)
@@ -149,7 +160,7 @@ def run_pipeline(
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
     # the bridges and 2 waypoints on each side stay as planned: a reconfiguration has no pose to fix
-    frozen = np.convolve(~original, np.ones(5), mode="same") > 0
+    frozen = freeze_short_runs(np.convolve(~original, np.ones(5), mode="same") > 0, min_run=10)
     if len(q_initial) > len(joint_path.q):
         messages.append(f"{len(q_initial) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
     timings["path_ik"] = time.perf_counter() - t0
