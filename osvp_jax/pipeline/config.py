@@ -63,6 +63,7 @@ class PipelineConfig:
     prior_voxel: float = 0.006  # [m] voxels of M_p for the planner's surface points
     mesh_voxel: float = 0.004  # [m] marching-cubes voxels of the meshes
     max_joint_step: float = 0.1  # [rad] larger steps of the initial joint path are bridged (bridge_jumps)
+    freeze_bridges: bool = False  # keep the bridges (and 2 waypoints around them) out of the replanning
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
 
     def __post_init__(self):

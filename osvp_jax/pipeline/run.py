@@ -160,7 +160,9 @@ def run_pipeline(
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
     # the bridges and 2 waypoints on each side stay as planned: a reconfiguration has no pose to fix
-    frozen = freeze_short_runs(np.convolve(~original, np.ones(5), mode="same") > 0, min_run=10)
+    frozen = None
+    if config.freeze_bridges:
+        frozen = freeze_short_runs(np.convolve(~original, np.ones(5), mode="same") > 0, min_run=10)
     if len(q_initial) > len(joint_path.q):
         messages.append(f"{len(q_initial) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
     timings["path_ik"] = time.perf_counter() - t0
