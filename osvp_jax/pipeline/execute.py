@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+import warnings
 from typing import Callable
 
 import jax.numpy as jnp
@@ -139,7 +140,7 @@ def execute_path(
     frames_i, frames_T, frames_t = [], [], []
     executed = [q_path[0]]
     poses = [T_exec[0]]
-    n_rejected = n_unsmooth = 0
+    n_rejected = n_unsmooth = n_skipped = 0
     for k, start in enumerate(range(0, n, rc.stride)):
         if replan:
             t_r = time.perf_counter()
@@ -179,9 +180,13 @@ def execute_path(
                 frame = capture(q_i, t_now)
                 timings["capture"] += time.perf_counter() - t_c
                 t_m = time.perf_counter()
-                info = online_map.update(frame)
+                with warnings.catch_warnings():  # counted in the messages instead of one warning per frame
+                    warnings.simplefilter("ignore", UserWarning)
+                    info = online_map.update(frame)
                 if info.used:
                     observed.add(frame)
+                else:
+                    n_skipped += 1
                 timings["map_update"] += time.perf_counter() - t_m
                 frames_i.append(i)
                 frames_T.append(np.asarray(frame.T_world_cam, np.float64))
@@ -191,6 +196,8 @@ def execute_path(
             progress(stop, n)
     if n_rejected:
         messages.append(f"{n_rejected} replanning windows had a non-finite step (not applied)")
+    if n_skipped:
+        messages.append(f"{n_skipped} of {len(frames_i)} frames did not show the object and were skipped by M_c")
     if n_unsmooth:
         messages.append(f"{n_unsmooth} replanning windows were not applied: the camera would have jumped")
     return Execution(
