@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from osvp_jax.pipeline import PlanContext
-from osvp_jax.planner import ViewPlan, ViewSpaceConfig, order_plan, reachable_candidates, set_cover
+from osvp_jax.planner import ViewPlan, order_plan, reachable_candidates, set_cover
 from osvp_jax.planner import visibility_matrix, with_initial_view
 
 

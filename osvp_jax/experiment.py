@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 import traceback
 from pathlib import Path
 from typing import Callable
@@ -22,7 +21,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import kinematics
 from osvp_jax import metrics, world
 from osvp_jax.frames import Frame, Intrinsics
 from osvp_jax.pipeline import PerceptionError, PipelineConfig, PipelineResult, PlanningError, plan_ours, run_pipeline
@@ -171,7 +169,6 @@ def run_trial(
     out = None if out_dir is None else Path(out_dir)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
     try:
         scene = world.make_scene(obj)
         if out is not None and meshes:
@@ -192,7 +189,6 @@ def run_trial(
     m = compute_metrics(result, gt, camera, config, seed)
     if out is not None:
         write_outputs(out, result, m, robot, gt, config, plots=plots, meshes=meshes)
-    del t0
     return TrialOutcome(name, method, seed, "ok", "", m, result)
 
 
