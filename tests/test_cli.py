@@ -53,3 +53,21 @@ def test_package_data_is_declared():
     assert kinematics.PANDA_MJCF.exists() and kinematics.PANDA_SPHERES.exists()
     pyproject = (REPO / "pyproject.toml").read_text()
     assert '"panda/*.xml"' in pyproject and '"panda/*.json"' in pyproject
+
+
+def test_run_and_bench_help_and_bad_arguments(capsys, tmp_path):
+    from osvp_jax import cli
+
+    for cmd in ("run", "bench"):
+        with pytest.raises(SystemExit) as e:
+            cli.main([cmd, "--help"])
+        assert e.value.code == 0
+        assert "--out" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        cli.main(["run", "--image", "5x5"])
+    assert e.value.code == 2 and "too small" in capsys.readouterr().err
+    assert cli.main(["run", "--mesh", str(tmp_path / "missing.stl"), "--quiet"]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert cli.main(["bench", "--objects", "sphere", "--methods", "ours,nbv", "--out", str(tmp_path / "b"),
+                     "--quiet"]) == 2  # fmt: skip
+    assert "nbv" in capsys.readouterr().err

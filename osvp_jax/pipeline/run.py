@@ -159,7 +159,8 @@ def run_pipeline(
     if joint_path.success.mean() < 0.5:
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
-    # the bridges and 2 waypoints on each side stay as planned: a reconfiguration has no pose to fix
+    # with freeze_bridges, the bridges and 2 waypoints on each side are not replanned (a reconfiguration
+    # has no pose to fix); measured on the sphere, freezing them made MDE worse (30.9 vs 19.4 mm), so off
     frozen = None
     if config.freeze_bridges:
         frozen = freeze_short_runs(np.convolve(~original, np.ones(5), mode="same") > 0, min_run=10)
