@@ -125,7 +125,8 @@ def execute_path(
     state = None
 
     def current_sdf():
-        pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), *prior_surface, config.replace_radius, config.surface_size)
+        pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), *prior_surface,
+                                         config.replace_radius, config.surface_size)  # fmt: skip
         return surface_sdf(pts, nrm, config.surface_tau, box=(region.lo, region.hi))
 
     if replan:
