@@ -9,7 +9,6 @@ import pytest
 
 from osvp_jax import cli, experiment
 
-pytestmark = pytest.mark.e2e
 
 
 @pytest.fixture(scope="module")
