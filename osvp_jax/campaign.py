@@ -102,7 +102,7 @@ TrialFn = Callable[[str, str, int, Path], Mapping]
 
 @dataclasses.dataclass(frozen=True)
 class CampaignResult:
-    """What `run_campaign` did. `rows`: the plan's recorded rows in plan order (object, seed, method),
+    """What `run_campaign` did. `rows`: the plan's recorded rows in plan order (seed, object, method),
     each a dict with the keys COLUMNS (seed int, metrics float, the rest str)."""
 
     out_dir: Path
@@ -600,8 +600,9 @@ def run_campaign(
       compile_cache_dir: the workers' shared persistent JAX compilation cache; None:
         out_dir/.jax_cache; False: none. Not applied when workers == 1.
 
-    The work runs in the order object, seed, method, so an interrupted campaign leaves whole
-    (object, seed) groups where it can. Returns a `CampaignResult`. Raises ValueError for an
+    The work runs in the order seed, object, method, so an interrupted campaign leaves whole
+    (object, seed) groups, every object with (nearly) the same initial views. Returns a
+    `CampaignResult`. Raises ValueError for an
     unknown method, trials < 1, or an out_dir/results.csv with other columns (left untouched);
     KeyboardInterrupt (and other BaseExceptions) stop the campaign after writing the table of what
     is done; the rows of finished trials are kept.
@@ -618,7 +619,7 @@ def run_campaign(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, table_path, summary_path = out_dir / "results.csv", out_dir / "table.md", out_dir / "summary.json"
-    plan = [(o, m, s) for o in objects for s in seeds for m in methods]
+    plan = [(o, m, s) for s in seeds for o in objects for m in methods]
     order = {k: i for i, k in enumerate(plan)}
 
     with _lock(out_dir):

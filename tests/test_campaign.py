@@ -17,7 +17,7 @@ from tests.campaign_fakes import fake_trial, metrics_for
 from tests.conftest import shared_path
 
 OBJECTS, METHODS, TRIALS = ["a", "b"], ["ours", "dm-osvp", "ma-scvp"], 3
-PLAN = [(o, m, s) for o in OBJECTS for s in range(TRIALS) for m in METHODS]
+PLAN = [(o, m, s) for s in range(TRIALS) for o in OBJECTS for m in METHODS]
 
 
 def run(out, fn=fake_trial, **kw):
@@ -40,7 +40,7 @@ def reference(tmp_path_factory):
 def test_uninterrupted_campaign_records_every_trial(reference):
     out, result = reference
     assert result.complete and result.n_run == len(PLAN) == 18 and result.n_skipped == 0
-    assert [campaign._key(r) for r in result.rows] == PLAN  # object, seed, method order
+    assert [campaign._key(r) for r in result.rows] == PLAN  # seed, object, method order
     rows = {campaign._key(r): r for r in read_results(out / "results.csv")}
     assert len(rows) == 18
     # (seed 1, ma-scvp) failed as reported: NaN metrics, reason on one line

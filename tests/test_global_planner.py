@@ -15,7 +15,7 @@ from conftest import shared_path
 
 from osvp_jax import losses
 from osvp_jax.frames import Intrinsics
-from osvp_jax.path import InterpolationConfig, densify, solve_joint_path
+from osvp_jax.path import ConformConfig, InterpolationConfig, conform_to_standoff, densify, solve_joint_path
 from osvp_jax.planner import (
     PlannerConfig,
     Prior,
@@ -192,6 +192,39 @@ def test_interpolation_radius_linear_and_endpoint_axes():
     np.testing.assert_allclose(np.asarray(R)[0], T[0, :3, :3], atol=1e-6)
     with pytest.raises(ValueError, match="centre"):
         densify(np.tile(np.eye(4), (2, 1, 1)), np.zeros(3))
+
+
+def test_conform_puts_the_path_on_the_standoff_of_a_box():
+    from osvp_jax.replan import analytic_sdf
+
+    c = np.array([0.55, 0.0, 0.1])
+    half = np.array([0.05, 0.08, 0.04])
+    phi = analytic_sdf.box(jnp.asarray(c, jnp.float32), jnp.asarray(half, jnp.float32))
+    d_star = 0.2
+    T = _views(c, [[0, 0, 1], [1, 0, 0.2], [0.2, 1, 0.6], [-0.5, 0.4, 0.3]], [0.24, 0.285, 0.273, 0.335])  # off d* by 0, 3, -2, 4 cm
+    before = densify(T, c, InterpolationConfig(spacing=0.01))
+    cfg = ConformConfig(blend_length=0.05)
+    path = conform_to_standoff(before, phi, c, d_star, cfg, min_z=0.2)
+    np.testing.assert_allclose(path.T_world_cam[path.view_index], T, atol=1e-12)  # the views are kept
+    _check_rotations(path.R_world_cam)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(before.p_world, axis=0), axis=1))])
+    to_view = np.abs(cum[:, None] - cum[before.view_index][None]).min(axis=1)
+    far = (to_view > 3 * 0.04) & (path.p_world[:, 2] > 0.2 + 1e-6)  # beyond every view's blend
+    assert far.sum() > 20
+    p = path.p_world[far]
+    # on {phi = d*} (the box's exact distance, computed here from the clamped nearest point) ...
+    nearest = c + np.clip(p - c, -half, half)
+    dist = np.linalg.norm(p - nearest, axis=1)
+    np.testing.assert_allclose(dist, d_star, atol=1e-4)
+    # ... on the same ray from c as before, looking at the nearest surface point
+    u0 = (before.p_world[far] - c) / np.linalg.norm(before.p_world[far] - c, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.cross(p - c, u0), 0.0, atol=1e-5)
+    np.testing.assert_allclose(path.R_world_cam[far, :, 2], (nearest - p) / dist[:, None], atol=1e-4)
+    assert (path.p_world[:, 2] >= np.minimum(0.2, before.p_world[:, 2]) - 1e-9).all()  # never moved below min_z
+    assert np.linalg.norm(np.diff(path.p_world, axis=0), axis=1).max() < 0.02  # continuous
+    assert (np.sum(path.quat_wxyz[1:] * path.quat_wxyz[:-1], axis=1) > 0.98).all()
+    with pytest.raises(ValueError, match="d_star"):
+        conform_to_standoff(before, phi, c, 0.0)
 
 
 # --- IK ------------------------------------------------------------------------------------------

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from osvp_jax.path import InterpolationConfig, JointPathConfig
+from osvp_jax.path import ConformConfig, InterpolationConfig, JointPathConfig
 from osvp_jax.planner import PlannerConfig, ViewSpaceConfig
 from osvp_jax.replan import EnergyConfig, ReplanConfig
 from osvp_jax.sdf import MapConfig, cpu_preset
@@ -58,6 +58,12 @@ class PipelineConfig:
         view_space=ViewSpaceConfig(n_surface_views=64, n_sphere_views=32), cover_time_limit=10.0
     )
     interpolation: InterpolationConfig = InterpolationConfig(spacing=0.01)
+    # ConformConfig(): the interpolated poses moved onto the prior's d* surface before the IK (an
+    # extension; dragon, seed 0: initial-path MDE 58 -> 40 mm, but 69 -> 99 bridged waypoints and the
+    # executed MDE 36.0 -> 44.2 mm, so off by default). None: the paper's interpolated path
+    conform: ConformConfig | None = None
+    conform_tau: float = 0.01  # [m] softness of the prior's surface distance for conforming (its normals)
+    conform_min_height: float = 0.05  # [m] above the table, the lowest camera position of a conformed path
     joint_path: JointPathConfig = JointPathConfig()
     execution: ExecutionConfig = ExecutionConfig()
     prior_voxel: float = 0.006  # [m] voxels of M_p for the planner's surface points

@@ -19,11 +19,12 @@ import trimesh
 
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
-from osvp_jax.path import JointPath, PosePath, bridge_jumps, densify, solve_joint_path
+from osvp_jax.path import JointPath, PosePath, bridge_jumps, conform_to_standoff, densify, solve_joint_path
 from osvp_jax.pipeline.config import PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.frames import backproject
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_mask, object_region, prior_from_map
+from osvp_jax.pipeline.blend import surface_sdf
 from osvp_jax.pipeline.perception import mirrored_points, segmented
 from osvp_jax.planner import Prior, ViewPlan, plan_views
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior
@@ -150,6 +151,10 @@ def run_pipeline(
     _progress(progress, "initial path")
     t0 = time.perf_counter()
     poses = densify(plan.T_world_cam, plan.center, config.interpolation)
+    if config.conform is not None:
+        phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.conform_tau)
+        poses = conform_to_standoff(poses, phi_prior, plan.center, config.d_star, config.conform,
+                                    min_z=pc.table_height + config.conform_min_height)  # fmt: skip
     if len(poses) > config.max_waypoints:
         raise PlanningError(f"the initial path has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
                             "raise the interpolation spacing")  # fmt: skip
