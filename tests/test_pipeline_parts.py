@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from osvp_jax import world
-from osvp_jax.frames import Intrinsics
+from osvp_jax.frames import Frame, Intrinsics
 from osvp_jax.pipeline import PerceptionConfig, PerceptionError, current_surface, object_points, surface_sdf
 from osvp_jax.pipeline import object_region, padded_length
-from osvp_jax.pipeline.perception import ObservedPoints, largest_cluster
+from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints, largest_cluster
 from osvp_jax.replan import analytic_sdf
 
 
@@ -129,3 +129,27 @@ def test_point_normals_are_outward_on_a_sphere():
     seen = u[:, 0] > 0.3  # the half a camera on +x sees
     n = point_normals(pts[seen], np.array([0.4, 0.0, 0.0]))
     assert np.sum(n * u[seen], axis=1).min() > 0.95
+
+
+def test_free_space_carving_drops_only_points_the_rays_passed():
+    # a camera at (0, 0, 1) looking down (-z) at a wall 1 m away; the left half of the image invalid
+    k = Intrinsics.realsense_d435(64, 48)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.0, 0.0, 1.0]
+    depth = np.ones((48, 64), np.float32)
+    depth[:, :32] = 0.0
+    frame = Frame(depth=depth, intrinsics=k, T_world_cam=T)
+    x_right = 0.05  # image right half (u > cx): x_cam > 0, i.e. world x > 0
+    pts = np.array([
+        [x_right, 0.0, 0.5],  # 0.5 m in front of the wall: carved
+        [x_right, 0.0, 0.01],  # 0.99 m deep, within the 1.5 cm margin of the 1 m wall: kept
+        [x_right, 0.0, -0.2],  # behind the wall: kept
+        [-x_right, 0.0, 0.5],  # in front of an invalid pixel: kept (no measurement)
+        [5.0, 0.0, 0.5],  # outside the image: kept
+        [x_right, 0.0, 2.0],  # behind the camera: kept
+    ])
+    carving = FreeSpaceCarving(pts, margin=0.015)
+    assert carving.add(frame) == 1
+    np.testing.assert_array_equal(carving.free, [True, False, False, False, False, False])
+    assert carving.add(frame) == 0 and carving.free.sum() == 1  # counted once

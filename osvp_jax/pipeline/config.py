@@ -35,12 +35,14 @@ class ExecutionConfig:
         window=20, stride=10, iters_per_window=40, energy=EnergyConfig(sphere_queries=32, normal_gradient=False)
     )
     learning_rate: float = 1e-3  # eta of Eq. (11)
-    max_step_growth: float = 3.0  # a window update is dropped if it makes a camera step this much longer
+    max_step_growth: float = 3.0  # a window update is cut back if it makes a camera step this much longer
+    update_fractions: tuple[float, ...] = (1.0, 0.5, 0.25, 0.125)  # tried in turn (backtracking); else dropped
     smoothness_scale: float = 1.0  # multiplies the paper's tension and curvature weights (3.0, 1.5)
     max_gradient_norm: float | None = 20.0  # clip |dE/dq| of a window step: at most eta * 20 rad per step
     capture_spacing: float = 0.06  # [m]
     capture_angle: float = 0.25  # [rad]
     replace_radius: float = 0.02  # [m] prior surface points this close to an observed point are dropped
+    carve_margin: float = 0.015  # [m] prior surface points a frame saw this far past are dropped (free space)
     surface_size: int = 8192  # points of the surface estimate the replanner's SDF is built from (static)
     surface_tau: float = 0.004  # [m] softness of its nearest distance
     speed: float = 0.1  # [m/s] camera speed along the path (frame time stamps only)

@@ -26,7 +26,7 @@ from kinematics.model import Robot
 from osvp_jax.frames import Frame
 from osvp_jax.pipeline.blend import current_surface, surface_sdf
 from osvp_jax.pipeline.config import ExecutionConfig
-from osvp_jax.pipeline.perception import ObservedPoints
+from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints
 from osvp_jax.replan import ReplanParams, analytic_sdf, gradient_descent, make_replanner
 from osvp_jax.sdf import OnlineMap
 
@@ -124,9 +124,12 @@ def execute_path(
     rp = replanner_for(rc, config.max_gradient_norm) if replan else None
     state = None
 
+    carving = FreeSpaceCarving(prior_surface[0], config.carve_margin)
+
     def current_sdf():
-        pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), *prior_surface,
-                                         config.replace_radius, config.surface_size)  # fmt: skip
+        kept = ~carving.free
+        pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), prior_surface[0][kept],
+                                         prior_surface[1][kept], config.replace_radius, config.surface_size)  # fmt: skip
         return surface_sdf(pts, nrm, config.surface_tau, box=(region.lo, region.hi))
 
     if replan:
@@ -141,7 +144,7 @@ def execute_path(
     frames_i, frames_T, frames_t = [], [], []
     executed = [q_path[0]]
     poses = [T_exec[0]]
-    n_rejected = n_unsmooth = n_skipped = 0
+    n_rejected = n_unsmooth = n_partial = n_skipped = 0
     for k, start in enumerate(range(0, n, rc.stride)):
         if replan:
             t_r = time.perf_counter()
@@ -156,10 +159,17 @@ def execute_path(
                 state = state._replace(n_rejected=state.n_rejected * 0)
             q_new = np.asarray(state.q, np.float64)
             q_new[:start] = q_work[:start]  # executed waypoints never move
-            if _smooth_enough(robot, q_work, q_new, start, rc.window, config.max_step_growth):
-                q_work = q_new
+            # backtracking: the largest fraction of the window's update under which the camera does not
+            # jump (all or nothing would leave a rejected window off d*, and then every later window's
+            # pull back from it would jump too)
+            for fraction in config.update_fractions:
+                q_try = q_work + fraction * (q_new - q_work)
+                if _smooth_enough(robot, q_work, q_try, start, rc.window, config.max_step_growth):
+                    q_work = q_try
+                    n_partial += fraction < 1.0
+                    break
             else:
-                n_unsmooth += 1  # the window's update would make the camera jump: keep the path as it was
+                n_unsmooth += 1  # even the smallest fraction would make the camera jump: keep the path
             ed, eo = rp.errors(q_work, sdf, robot, d_star)
             stop = min(start + rc.stride, n)
             e_dist[start:stop] = np.asarray(ed)[start:stop]
@@ -184,6 +194,7 @@ def execute_path(
                 with warnings.catch_warnings():  # counted in the messages instead of one warning per frame
                     warnings.simplefilter("ignore", UserWarning)
                     info = online_map.update(frame)
+                carving.add(frame)
                 if info.used:
                     observed.add(frame)
                 else:
@@ -199,6 +210,8 @@ def execute_path(
         messages.append(f"{n_rejected} replanning windows had a non-finite step (not applied)")
     if n_skipped:
         messages.append(f"{n_skipped} of {len(frames_i)} frames did not show the object and were skipped by M_c")
+    if n_partial:
+        messages.append(f"{n_partial} replanning windows were applied in part (backtracking): the whole update jumped")
     if n_unsmooth:
         messages.append(f"{n_unsmooth} replanning windows were not applied: the camera would have jumped")
     return Execution(

@@ -157,6 +157,36 @@ def point_normals(points: np.ndarray, viewpoint: np.ndarray, k: int = 10) -> np.
     return np.where(flip[:, None], -normal, normal)
 
 
+class FreeSpaceCarving:
+    """Which of the prior's surface points the frames have shown to be free space: a point whose pixel
+    measured a depth beyond it by more than `margin` [m] lies on a ray that passed through it (space
+    carving). M_p guesses the unseen back of the object; where that guess stands in front of the real
+    surface, observed points are too far from it to replace it (current_surface's replace_radius),
+    and the replanner would keep the camera at d* from a phantom surface."""
+
+    def __init__(self, points: np.ndarray, margin: float = 0.015):
+        self.points = np.asarray(points, np.float64).reshape(-1, 3)
+        self.margin = float(margin)
+        self.free = np.zeros(len(self.points), bool)
+
+    def add(self, frame: Frame) -> int:
+        """Carve with one frame (its valid depths, including the table's); returns how many points were new."""
+        T = np.asarray(frame.T_world_cam, np.float64)
+        p = (self.points - T[:3, 3]) @ T[:3, :3]  # camera frame
+        k = frame.intrinsics
+        z = p[:, 2]
+        in_front = z > 1e-6
+        zs = np.where(in_front, z, 1.0)
+        u = np.round(k.fx * p[:, 0] / zs + k.cx).astype(np.int64)
+        v = np.round(k.fy * p[:, 1] / zs + k.cy).astype(np.int64)
+        inside = in_front & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        depth = np.asarray(frame.depth, np.float64)[np.clip(v, 0, k.height - 1), np.clip(u, 0, k.width - 1)]
+        measured = inside & np.isfinite(depth) & (depth > 0)
+        carved = measured & (depth > z + self.margin) & ~self.free
+        self.free |= carved
+        return int(carved.sum())
+
+
 class ObservedPoints:
     """The surface points observed so far, one per voxel (insertion order) with PCA normals, for the
     replanner's surface estimate and for the fused point cloud."""
