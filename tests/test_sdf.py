@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from osvp_jax import sdf as S
+from osvp_jax.sdf import maps as M
 from osvp_jax.sdf import network as N
 from osvp_jax.sdf import training as T
 from tests import sdf_scenes as sc
@@ -216,7 +217,8 @@ def test_a_nonfinite_step_is_not_applied():
     om = S.OnlineMap(_region(shape), CFG, jax.random.key(0))
     om.update(sc.views(shape, 10)[0])
     before = jax.tree_util.tree_leaves(om.map.params)
-    om._rays["origin"][:] = np.nan  # bypasses the frame checks on purpose
+    store = om._replay.store  # poisoned on the device: bypasses the frame checks on purpose
+    om._replay = om._replay._replace(store=store._replace(origin=jnp.full_like(store.origin, jnp.nan)))
     assert np.isnan(om.train(3))
     after = jax.tree_util.tree_leaves(om.map.params)
     assert all(np.array_equal(x, y) for x, y in zip(before, after))
@@ -226,12 +228,13 @@ def test_sweeping_weights_and_parameters_does_not_recompile():
     shape = sc.Sphere()
     om = S.OnlineMap(_region(shape), CFG, jax.random.key(0))
     om.update(sc.views(shape, 10)[0])
-    n0 = T.train_steps._cache_size()
-    for w in (0.1, 0.5):
+    n0 = T.train_steps._cache_size(), M._online_update._cache_size()
+    for i, w in enumerate((0.1, 0.5)):
         om._lp = dataclasses.replace(CFG, eik_weight=w, truncation=0.02 + w / 10).loss_params()
         om._state.opt_state.hyperparams["learning_rate"] = jnp.asarray(w * 1e-3, jnp.float32)
         om.train(2)
-    assert T.train_steps._cache_size() == n0
+        om.update(sc.views(shape, 10)[i + 1])
+    assert (T.train_steps._cache_size(), M._online_update._cache_size()) == n0
 
     @jax.jit
     def consumer(sdf_fn, x):

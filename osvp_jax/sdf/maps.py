@@ -24,6 +24,7 @@ replay window (the latest `n_recent` frames + `n_keyframes` keyframes drawn by t
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from typing import NamedTuple
 
@@ -40,6 +41,7 @@ from osvp_jax.sdf.training import (
     ProjectionImage,
     RayStore,
     SampleConfig,
+    TrainState,
     init_state,
     loss_params,
     make_optimizer,
@@ -191,9 +193,16 @@ def _ray_box(o, d, lo, hi):
     return np.maximum(np.minimum(t1, t2).max(-1), 0.0), np.maximum(t1, t2).min(-1)
 
 
-def frame_rays(frame: Frame, region: Region | None, config: MapConfig, key, closing: bool, name="frame",
-               image: bool = True):  # fmt: skip
-    """Rays of `frame` that pass through the object region, at most `config.rays_stored` of them.
+def host_rng(key) -> np.random.Generator:
+    """A NumPy generator seeded by a JAX PRNG key (typed or raw uint32): host-side draws, no device call."""
+    data = jax.random.key_data(key) if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    return np.random.default_rng(np.asarray(data, np.uint32).ravel().tolist())
+
+
+def frame_rays(frame: Frame, region: Region | None, config: MapConfig, rng: np.random.Generator, closing: bool,
+               name="frame", image: bool = True):  # fmt: skip
+    """Rays of `frame` that pass through the object region, at most `config.rays_stored` of them
+    (a uniform draw by `rng` when more hit it).
 
     With `closing`, the assumed back surface of the prior (mirror through the farthest visible
     depth along the mean viewing direction) is attached to each object ray. Returns the region
@@ -229,8 +238,7 @@ def frame_rays(frame: Frame, region: Region | None, config: MapConfig, key, clos
     t_far = np.minimum(far, t1)
     keep = np.flatnonzero(hits)
     if len(keep) > config.rays_stored:
-        keep = np.sort(np.asarray(jax.random.permutation(key, len(keep)))[: config.rays_stored])
-        keep = np.flatnonzero(hits)[keep]
+        keep = keep[np.sort(rng.choice(len(keep), config.rays_stored, replace=False))]
     n = len(keep)
     R = config.rays_stored
 
@@ -338,7 +346,7 @@ def fit_prior(frame: Frame, config: MapConfig | None = None, key=None, region: R
     config = cpu_preset() if config is None else config
     key = jax.random.key(0) if key is None else key
     k_rays, k_init, k_train = jax.random.split(key, 3)
-    region, rays, img = frame_rays(frame, region, config, k_rays, closing=True)
+    region, rays, img = frame_rays(frame, region, config, host_rng(k_rays), closing=True)
     params = init_params(config.network, k_init, region.center, region.half_extent)
     samples = prior_samples(config)
     state = _init_state(params, config, 1)
@@ -368,6 +376,93 @@ class UpdateInfo(NamedTuple):
     pending: int = 0  # steps owed after this update (carried over under MapConfig.max_steps_per_update)
 
 
+_RAY_COLUMNS = 10  # a frame's rays packed as (R, 10): origin, direction, depth, back, t_near, t_far
+_NO_BUDGET = 2**30  # the step budget when MapConfig.max_steps_per_update is None
+
+
+def _packed(rays: FrameRays) -> np.ndarray:
+    """A frame's padded rays as one (R, 10) float32 array (one host -> device copy per update)."""
+    columns = np.stack([rays.depth, rays.back, rays.t_near, rays.t_far], axis=-1)
+    return np.concatenate([rays.origin, rays.direction, columns], axis=-1, dtype=np.float32)
+
+
+class _Replay(NamedTuple):
+    """OnlineMap's replay window, resident on the device and donated to each update."""
+
+    store: RayStore  # (slots, rays_stored): the latest n_recent frames, then the keyframes
+    recent: jax.Array  # (n_recent,) int32 slots of the latest frames, newest last (repeated while fewer)
+    keyframe_mask: jax.Array  # (slots,) bool
+    n_keyframes: jax.Array  # () int32
+    n_frames: jax.Array  # () int32 frames stored so far
+    key: jax.Array  # PRNG key of the updates (keyframe test and training)
+
+
+def _empty_replay(n_slots: int, config: MapConfig, key) -> _Replay:
+    R, n_recent = config.rays_stored, config.samples.n_recent
+    store = RayStore(jnp.zeros((n_slots, R, 3)), jnp.zeros((n_slots, R, 3)), jnp.ones((n_slots, R)),
+                     jnp.full((n_slots, R), BIG), jnp.zeros((n_slots, R)), jnp.zeros((n_slots, R)),
+                     jnp.zeros((n_slots,), jnp.int32))  # fmt: skip
+    return _Replay(store, jnp.zeros((n_recent,), jnp.int32), jnp.zeros((n_slots,), bool), jnp.zeros((), jnp.int32),
+                   jnp.zeros((), jnp.int32), key)  # fmt: skip
+
+
+def _recent_slots(n_frames, n_recent: int):
+    """The window's recent slots after `n_frames` frames (frame i in slot i % n_recent): the latest
+    min(n_frames, n_recent) slots, oldest first, repeated cyclically so that the newest comes last."""
+    n = jnp.minimum(n_frames, n_recent)
+    p = jnp.arange(n_recent, dtype=jnp.int32)
+    return ((n_frames - n + (p - n_recent) % n) % n_recent).astype(jnp.int32)
+
+
+def _write(store: RayStore, slot, rays, count) -> RayStore:
+    return RayStore(*(a.at[slot].set(r) for a, r in zip(store[:-1], rays)), store.count.at[slot].set(count))
+
+
+@functools.partial(jax.jit, static_argnames=("config", "optimizer"), donate_argnames=("replay",))
+def _online_update(replay: _Replay, state: TrainState, params: SDFParams, frame, counts, lp: LossParams,
+                   img: ProjectionImage, *, config: MapConfig, optimizer):  # fmt: skip
+    """OnlineMap.update's device part in one call: store the frame's rays (`frame`, packed (R, 10)), the
+    keyframe test, the keyframe's slot and the training steps. `counts`: [steps pending, step budget].
+
+    Returns the new replay window and state and, as one float32 array (one host sync), [loss of the last
+    step, keyframe, steps run, test rays explained, steps pending, keyframes stored].
+    """
+    c, n_recent = config, config.samples.n_recent
+    o, d = frame[:, 0:3], frame[:, 3:6]
+    D, back, t0, t1 = (frame[:, i] for i in range(6, 10))
+    n = jnp.sum(t1 > t0).astype(jnp.int32)
+    key, k_check, k_train = jax.random.split(replay.key, 3)
+    # Keyframe test: how many test rays have a sphere-traced depth within keyframe_tol (0 before the
+    # first keyframe); a keyframe if count / keyframe_rays < keyframe_fraction (decided on the count).
+    N = c.keyframe_rays
+    idx = jax.random.randint(k_check, (N,), 0, n)
+    t = render_depth(params._replace(net=state.net), o[idx], d[idx], t0[idx], t1[idx], net_cfg=c.network)
+    n_explained = jnp.sum(jnp.abs(t - D[idx]) / D[idx] < c.keyframe_tol) * (replay.n_keyframes > 0)
+    is_kf = n_explained < sum(k / N < c.keyframe_fraction for k in range(N + 1))
+    # A new keyframe takes the next free slot, else replaces the best-explained (lowest loss) but the first.
+    slots = jnp.arange(replay.keyframe_mask.shape[0])
+    fl, n_kf = state.frame_loss, replay.n_keyframes
+    replaceable = replay.keyframe_mask & (slots > n_recent)
+    has_free = n_kf < c.max_keyframes
+    kslot = jnp.where(has_free, n_recent + n_kf, jnp.argmin(jnp.where(replaceable, fl, jnp.inf)))
+    keep_kf = is_kf & (has_free | jnp.any(replaceable))
+    rays = (o, d, D, back, t0, t1)
+    store = _write(replay.store, replay.n_frames % n_recent, rays, n)
+    store = _write(store, jnp.where(keep_kf, kslot, replay.n_frames % n_recent), rays, n)
+    state = state._replace(frame_loss=jnp.where(keep_kf, fl.at[kslot].set(jnp.maximum(fl.max(), 1.0)), fl))
+    kf_mask = replay.keyframe_mask | (keep_kf & (slots == kslot))
+    n_kf = (n_kf + (keep_kf & has_free)).astype(jnp.int32)
+    n_frames = replay.n_frames + 1
+    recent = _recent_slots(n_frames, n_recent)
+    # Training: the frame's steps plus those pending, at most the budget.
+    owed = counts[0] + jnp.where(is_kf, c.steps_keyframe, c.steps_frame)
+    steps = jnp.minimum(owed, counts[1])
+    state, loss = train_steps(state, params, store, recent, kf_mask, img, lp, steps, k_train, net_cfg=c.network,
+                              cfg=c.samples, optimizer=optimizer)  # fmt: skip
+    info = jnp.stack([jnp.asarray(v, jnp.float32) for v in (loss, is_kf, steps, n_explained, owed - steps, n_kf)])
+    return _Replay(store, recent, kf_mask, n_kf, n_frames, key), state, info
+
+
 class OnlineMap:
     """M_c: iSDF's multi-view map learned online from a stream of frames (Section IV-D).
 
@@ -377,7 +472,10 @@ class OnlineMap:
     `MapConfig.max_steps_per_update`, at most that many now; the rest stay `pending_steps` and run in
     the next updates, `train` or `catch_up`). Unusable frames are skipped with a warning and leave the
     map unchanged. `map` is the current SDFMap. With `warm_up` (default) the constructor compiles the
-    training loop and the keyframe test, so that no update pays for compilation.
+    update and the training loop, so that no update pays for compilation.
+
+    The ray store stays on the device; an update is one jitted call (`_online_update`: keyframe test,
+    slot choice, training) and one host sync, after the frame's rays are computed in NumPy.
     """
 
     def __init__(self, region: Region, config: MapConfig | None = None, key=None, warm_up: bool = True):
@@ -390,26 +488,17 @@ class OnlineMap:
         if budget is not None and (not isinstance(budget, int) or budget < 1):
             raise ValueError(f"MapConfig.max_steps_per_update must be None or a positive int, got {budget!r}")
         key = jax.random.key(0) if key is None else key
-        self._key, k_init = jax.random.split(key)
+        self._key, k_init, k_updates, k_rays = jax.random.split(key, 4)
+        self._rng = host_rng(k_rays)  # draws the stored rays of frames with more than rays_stored
         self.region = region
         c = self.config
         self.n_slots = c.samples.n_recent + c.max_keyframes
         params = init_params(c.network, k_init, region.center, region.half_extent)
         self._params = params
         self._state = _init_state(params, c, self.n_slots)
-        R = c.rays_stored
-        self._rays = {
-            "origin": np.zeros((self.n_slots, R, 3), np.float32),
-            "direction": np.zeros((self.n_slots, R, 3), np.float32),
-            "depth": np.ones((self.n_slots, R), np.float32),
-            "back": np.full((self.n_slots, R), BIG, np.float32),
-            "t_near": np.zeros((self.n_slots, R), np.float32),
-            "t_far": np.zeros((self.n_slots, R), np.float32),
-            "count": np.zeros((self.n_slots,), np.int32),
-        }
-        self._recent: list[int] = []  # slots of the latest frames, newest last
-        self._keyframes: list[int] = []
+        self._replay = _empty_replay(self.n_slots, c, k_updates)
         self.n_frames = 0
+        self._n_keyframes = 0
         self._pending = 0
         self._lp = c.loss_params()
         self._no_image = _dummy_image()
@@ -417,94 +506,49 @@ class OnlineMap:
             self._warm_up()
 
     def _warm_up(self) -> None:
-        """Compile train_steps (run for 0 steps: the state is unchanged) and the keyframe test (its
-        choice of test rays and render_depth) for the shapes `update` uses. Consumes no PRNG key."""
+        """Compile the update (run with a step budget of 0 on a fresh replay window; its outputs are
+        dropped) and train_steps (run for 0 steps) for the shapes they see. Consumes no PRNG key."""
         c = self.config
-        n = c.keyframe_rays
-        jax.block_until_ready(jax.random.randint(self._key, (n,), 0, 1))
-        z = jnp.zeros((n,), jnp.float32)
-        jax.block_until_ready(render_depth(self._params, jnp.zeros((n, 3)), jnp.zeros((n, 3)), z, z,
-                                           net_cfg=c.network))  # fmt: skip
-        recent = jnp.zeros((c.samples.n_recent,), jnp.int32)
-        store = RayStore(*(jnp.asarray(self._rays[f]) for f in RayStore._fields))
-        out = train_steps(self._state, self._params, store, recent, jnp.zeros((self.n_slots,), bool), self._no_image,
-                          self._lp, 0, self._key, net_cfg=c.network, cfg=c.samples, optimizer=_OPTIMIZER)  # fmt: skip
+        fresh = _empty_replay(self.n_slots, c, jax.random.fold_in(self._replay.key, 0))
+        out = _online_update(fresh, self._state, self._params, np.zeros((c.rays_stored, _RAY_COLUMNS), np.float32),
+                             np.zeros(2, np.int32), self._lp, self._no_image, config=c, optimizer=_OPTIMIZER)  # fmt: skip
         jax.block_until_ready(out)
+        jax.block_until_ready(self._train_steps(0, self._key))
 
     @property
     def pending_steps(self) -> int:
         """Training steps owed to the frames so far and not yet run (see MapConfig.max_steps_per_update)."""
         return self._pending
+
     @property
     def map(self) -> SDFMap:
         return SDFMap(self.config.network, self._params._replace(net=self._state.net), self.region)
 
     @property
     def n_keyframes(self) -> int:
-        return len(self._keyframes)
-
-    def _next_key(self):
-        self._key, k = jax.random.split(self._key)
-        return k
-
-    def _put(self, slot: int, rays: FrameRays):
-        for f in ("origin", "direction", "depth", "back", "t_near", "t_far"):
-            self._rays[f][slot] = getattr(rays, f)
-        self._rays["count"][slot] = _n_rays(rays)
-
-    def _explained(self, rays: FrameRays, key) -> float:
-        n = _n_rays(rays)
-        idx = np.asarray(jax.random.randint(key, (self.config.keyframe_rays,), 0, n))
-        t = render_depth(self.map.params, jnp.asarray(rays.origin[idx]), jnp.asarray(rays.direction[idx]),
-                         jnp.asarray(rays.t_near[idx]), jnp.asarray(rays.t_far[idx]), net_cfg=self.config.network)  # fmt: skip
-        D = rays.depth[idx]
-        return float(np.mean(np.abs(np.asarray(t) - D) / D < self.config.keyframe_tol))
+        return self._n_keyframes
 
     def update(self, frame: Frame) -> UpdateInfo:
         """Learn from one more frame (incremental). Returns UpdateInfo; skips bad frames with a warning."""
         c = self.config
-        k_rays, k_check, k_train = jax.random.split(self._next_key(), 3)
         try:
-            _, rays, _ = frame_rays(frame, self.region, c, k_rays, closing=False, image=False)
+            _, rays, _ = frame_rays(frame, self.region, c, self._rng, closing=False, image=False)
         except BadFrameError as err:
             warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=2)
             return UpdateInfo(False, False, 0, float("nan"), float("nan"), self._pending)
-        explained = 0.0 if not self._keyframes else self._explained(rays, k_check)
-        is_kf = explained < c.keyframe_fraction
-        n_recent = c.samples.n_recent
-        slot = self.n_frames % n_recent
-        self._put(slot, rays)
-        self._recent = [s for s in self._recent if s != slot] + [slot]
-        if is_kf:
-            fl = np.asarray(self._state.frame_loss)
-            if len(self._keyframes) < c.max_keyframes:
-                kslot = n_recent + len(self._keyframes)
-                self._keyframes.append(kslot)
-            else:  # replace the best-explained keyframe (lowest loss), never the first
-                kslot = min(self._keyframes[1:], key=lambda s: fl[s])
-            self._put(kslot, rays)
-            fl = fl.copy()
-            fl[kslot] = max(fl.max(), 1.0)
-            self._state = self._state._replace(frame_loss=jnp.asarray(fl))
+        budget = _NO_BUDGET if c.max_steps_per_update is None else c.max_steps_per_update
+        self._replay, self._state, info = _online_update(
+            self._replay, self._state, self._params, _packed(rays), np.asarray([self._pending, budget], np.int32),
+            self._lp, self._no_image, config=c, optimizer=_OPTIMIZER)  # fmt: skip
+        loss, is_kf, steps, n_explained, pending, n_kf = np.asarray(info).tolist()
         self.n_frames += 1
-        self._pending += c.steps_keyframe if is_kf else c.steps_frame
-        budget = c.max_steps_per_update
-        steps = self._pending if budget is None else min(self._pending, budget)
-        self._pending -= steps
-        loss = self._train(steps, k_train)
-        return UpdateInfo(True, bool(is_kf), steps, loss, explained, self._pending)
+        self._pending, self._n_keyframes = int(pending), int(n_kf)
+        return UpdateInfo(True, bool(is_kf), int(steps), loss, n_explained / c.keyframe_rays, self._pending)
 
-    def _train(self, steps: int, key) -> float:
-        c = self.config
-        n_recent = c.samples.n_recent
-        recent = (self._recent * n_recent)[-n_recent:]
-        kf_mask = np.zeros(self.n_slots, bool)
-        kf_mask[self._keyframes] = True
-        store = RayStore(*(jnp.asarray(self._rays[f]) for f in RayStore._fields))
-        self._state, loss = train_steps(self._state, self._params, store, jnp.asarray(recent, jnp.int32),
-                                        jnp.asarray(kf_mask), self._no_image, self._lp, int(steps), key,
-                                        net_cfg=c.network, cfg=c.samples, optimizer=_OPTIMIZER)  # fmt: skip
-        return float(loss)
+    def _train_steps(self, n_steps: int, key):
+        c, r = self.config, self._replay
+        return train_steps(self._state, self._params, r.store, r.recent, r.keyframe_mask, self._no_image, self._lp,
+                           n_steps, key, net_cfg=c.network, cfg=c.samples, optimizer=_OPTIMIZER)  # fmt: skip
 
     def train(self, n_steps: int) -> float:
         """Extra steps over the stored frames without a new one (e.g. while the robot waits).
@@ -517,7 +561,9 @@ class OnlineMap:
         if int(n_steps) < 0:
             raise ValueError(f"n_steps must be >= 0, got {n_steps}")
         self._pending = max(self._pending - int(n_steps), 0)
-        return self._train(int(n_steps), self._next_key())
+        self._key, key = jax.random.split(self._key)
+        self._state, loss = self._train_steps(int(n_steps), key)
+        return float(loss)
 
     def catch_up(self) -> float:
         """Run the `pending_steps` now (e.g. when the robot stops); the loss of the last step (NaN if none)."""
