@@ -1,7 +1,7 @@
 """Benchmark of the SDF stage (issue 4): training step, prior fit, online update, queries.
 
     python benchmarks/sdf.py [--quick] [--json PATH] [--presets cpu,isdf] [--max-steps N] [--study]
-                             [--budget N] [--matmul bfloat16]
+                             [--budget N] [--matmul bfloat16] [--online-only] [--profile]
 
 For each preset: seconds per training step (online window), the prior fit from one frame, the
 update per new frame over a 10-frame stream of an analytic sphere (tests/sdf_scenes.py), and the
@@ -10,7 +10,8 @@ caps every training call at N steps (for the iSDF preset on a CPU, where one ste
 prior fit is scaled by (steps / N), an update gets its left-out steps added at the measured step time;
 such numbers are marked "scaled". `--budget N` sets `MapConfig.max_steps_per_update` (the steps a
 frame asks for beyond N are carried over to the next updates; the steps still pending after the stream
-are reported); `--matmul bfloat16` sets `NetworkConfig.matmul_dtype`. `--study` trains candidate
+are reported); `--matmul bfloat16` sets `NetworkConfig.matmul_dtype`; `--profile` times the phases of
+`OnlineMap.update` (see `profile_updates`) on a second map over the same stream. `--study` trains candidate
 designs on the same stream until the median |phi| on the observed surface and the median normal
 error reach a target and reports the training time to get there (speed at equal accuracy).
 Runs unchanged on a GPU (the JSON records the backend and device).
@@ -33,6 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from osvp_jax import sdf as S  # noqa: E402
+from osvp_jax.sdf import maps as M  # noqa: E402  (--profile times OnlineMap.update's parts)
 from osvp_jax.sdf import training as T  # noqa: E402
 from tests import sdf_scenes as sc  # noqa: E402  (analytic sphere/box renderer)
 
@@ -135,6 +137,42 @@ def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: i
     return out
 
 
+def profile_updates(cfg: S.MapConfig, frames, shape) -> dict:
+    """Milliseconds per phase of OnlineMap.update (medians over the stream without its first frame).
+
+    frame_rays: frame -> packed rays in NumPy; update_no_steps: the update's device call with a budget
+    of 0 steps on a copy of the replay window (host -> device copy of the rays, keyframe test, store
+    writes, dispatch and the one sync); keyframe_test: its sphere trace alone; train_call: `train(0)`'s
+    dispatch and sync; update: the whole update; step: (update - frame_rays - update_no_steps) / steps.
+    """
+    region = S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
+    om = S.OnlineMap(region, cfg, jax.random.key(1))
+    c, rng, no_steps = om.config, np.random.default_rng(0), M._schedule(cfg, 0)
+    ms: dict = {k: [] for k in ("frame_rays", "update_no_steps", "keyframe_test", "train_call", "update", "step")}
+    for i, f in enumerate(frames):
+        t0 = time.perf_counter()
+        packed = M._packed(M.frame_rays(f, region, c, rng, closing=False, image=False)[1])
+        t_rays = time.perf_counter() - t0
+        copy = _block(jax.tree_util.tree_map(jnp.copy, om._replay))
+        t0 = time.perf_counter()
+        np.asarray(om._device_update(copy, packed, 0, no_steps)[2])
+        t_fixed = time.perf_counter() - t0
+        idx = jnp.asarray(rng.integers(0, int(np.count_nonzero(packed[:, 9] > packed[:, 8])), c.keyframe_rays))
+        rays = [jnp.asarray(packed[:, a:b])[idx] for a, b in ((0, 3), (3, 6), (8, 9), (9, 10))]
+        rays[2:] = [r[:, 0] for r in rays[2:]]
+        _, t_test = _timed(T.render_depth, om.map.params, *rays, net_cfg=c.network)
+        _, t_train = _timed(lambda: float(om._train_steps(0, om._key)[1]))
+        info, t_update = _timed(om.update, f)
+        if i == 0:
+            continue
+        for k, v in (("frame_rays", t_rays), ("update_no_steps", t_fixed), ("keyframe_test", t_test),
+                     ("train_call", t_train), ("update", t_update)):  # fmt: skip
+            ms[k].append(1e3 * v)
+        if info.steps:
+            ms["step"].append(1e3 * (t_update - t_rays - t_fixed) / info.steps)
+    return {k: float(np.median(v)) if v else float("nan") for k, v in ms.items()}
+
+
 def study(frames, shape, budget_s: float, target_mm: float, target_deg: float) -> list[dict]:
     """Training time (stream + extra steps) until median |phi| <= target_mm and the median normal
     error <= target_deg on the observed surface, per candidate design."""
@@ -187,6 +225,7 @@ def main(argv=None) -> int:
                     help="comma list of MapConfig.max_steps_per_update values (none: no budget), each run per preset")
     ap.add_argument("--matmul", default="none", help="comma list of NetworkConfig.matmul_dtype values: none, bfloat16")
     ap.add_argument("--online-only", action="store_true", help="skip the prior fit and the queries")
+    ap.add_argument("--profile", action="store_true", help="also time the phases of OnlineMap.update [ms]")
     args = ap.parse_args(argv)
     presets = {"cpu": S.cpu_preset, "isdf": S.isdf_preset}
     names = [p.strip() for p in args.presets.split(",") if p.strip()]
@@ -214,6 +253,8 @@ def main(argv=None) -> int:
                     pc = dataclasses.replace(pc, network=dataclasses.replace(pc.network, matmul_dtype=mm))
                 r = bench_preset(p, pc, frames, shape, args.quick, cap, args.online_only)
                 r["budget"], r["matmul_dtype"] = budget, None if mm == "none" else mm
+                if args.profile:
+                    r["profile_ms"] = profile_updates(pc, frames, shape)
                 results.append(r)
     hdr = (f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
            f"{'(median)':>8s} {'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
@@ -233,6 +274,10 @@ def main(argv=None) -> int:
               f"{r['update_max_s'] * 1e3:.1f} ms; steps per update {r['steps_per_update']}, pending after the stream "
               f"{r['pending_after_stream']}; OnlineMap() {r['online_create_s']:.2f} s (compiles); budget {r['budget']}, "
               f"matmul {r['matmul_dtype']}")  # fmt: skip
+    for r in results:
+        if "profile_ms" in r:
+            print(f"{r['preset']} budget {r['budget']}: update phases, median ms: "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in r["profile_ms"].items()))  # fmt: skip
     if any(r["prior_scaled"] or r["update_scaled"] for r in results):
         print(f"* scaled from --max-steps {args.max_steps} to the preset's step counts")
     out = {"benchmark": "sdf", "env": env, "quick": args.quick, "max_steps": args.max_steps, "results": results}

@@ -274,3 +274,21 @@ def test_step_budget_carries_keyframe_steps_over():
     assert info.steps == CFG.steps_keyframe and info.pending == plain.pending_steps == 0
     with pytest.raises(ValueError, match="max_steps_per_update"):
         S.OnlineMap(_region(shape), dataclasses.replace(CFG, max_steps_per_update=0))
+
+
+def test_keyframes_beyond_max_replace_all_but_the_first():
+    """With every frame a keyframe and 2 keyframe slots: the first keyframe stays, later ones take the
+    second slot; a map taken before an update stays usable (the update donates only the ray store)."""
+    shape = sc.Sphere()
+    frames = sc.views(shape, 4, 40, 30)
+    cfg = dataclasses.replace(CFG, max_keyframes=2, keyframe_fraction=1.01, steps_keyframe=1, steps_frame=1)
+    om = S.OnlineMap(_region(shape), cfg, jax.random.key(0))
+    first_slot = cfg.samples.n_recent
+    om.update(frames[0])
+    first = np.asarray(om._replay.store.direction[first_slot])
+    before = om.map
+    infos = [om.update(f) for f in frames[1:]]
+    assert all(i.keyframe for i in infos) and om.n_keyframes == 2
+    np.testing.assert_array_equal(np.asarray(om._replay.store.direction[first_slot]), first)
+    assert np.asarray(om._replay.keyframe_mask).sum() == 2
+    assert np.isfinite(np.asarray(before.phi(np.zeros((2, 3))))).all()

@@ -377,13 +377,28 @@ class UpdateInfo(NamedTuple):
 
 
 _RAY_COLUMNS = 10  # a frame's rays packed as (R, 10): origin, direction, depth, back, t_near, t_far
-_NO_BUDGET = 2**30  # the step budget when MapConfig.max_steps_per_update is None
 
 
 def _packed(rays: FrameRays) -> np.ndarray:
     """A frame's padded rays as one (R, 10) float32 array (one host -> device copy per update)."""
     columns = np.stack([rays.depth, rays.back, rays.t_near, rays.t_far], axis=-1)
     return np.concatenate([rays.origin, rays.direction, columns], axis=-1, dtype=np.float32)
+
+
+class _Schedule(NamedTuple):
+    """The keyframe test's and the step schedule's numbers (arrays: changing them never recompiles)."""
+
+    steps: jax.Array  # int32 [steps_keyframe, steps_frame, step budget per update, explained test rays needed]
+    keyframe_tol: jax.Array  # () relative depth error counted as explained
+
+
+def _schedule(config: MapConfig, budget: int | None) -> _Schedule:
+    """The config's schedule with `budget` steps per update (None: no budget). The explained test rays
+    needed for "no keyframe" are the least count with count / keyframe_rays >= keyframe_fraction."""
+    n = config.keyframe_rays
+    needed = sum(k / n < config.keyframe_fraction for k in range(n + 1))
+    steps = [config.steps_keyframe, config.steps_frame, 2**30 if budget is None else budget, needed]
+    return _Schedule(jnp.asarray(steps, jnp.int32), jnp.asarray(config.keyframe_tol, jnp.float32))
 
 
 class _Replay(NamedTuple):
@@ -418,47 +433,49 @@ def _write(store: RayStore, slot, rays, count) -> RayStore:
     return RayStore(*(a.at[slot].set(r) for a, r in zip(store[:-1], rays)), store.count.at[slot].set(count))
 
 
-@functools.partial(jax.jit, static_argnames=("config", "optimizer"), donate_argnames=("replay",))
-def _online_update(replay: _Replay, state: TrainState, params: SDFParams, frame, counts, lp: LossParams,
-                   img: ProjectionImage, *, config: MapConfig, optimizer):  # fmt: skip
+@functools.partial(jax.jit, static_argnames=("net_cfg", "cfg", "keyframe_rays", "optimizer"),
+                   donate_argnames=("replay",))  # fmt: skip
+def _online_update(replay: _Replay, state: TrainState, params: SDFParams, frame, pending, schedule: _Schedule,
+                   lp: LossParams, img: ProjectionImage, *, net_cfg: NetworkConfig, cfg: SampleConfig,
+                   keyframe_rays: int, optimizer):  # fmt: skip
     """OnlineMap.update's device part in one call: store the frame's rays (`frame`, packed (R, 10)), the
-    keyframe test, the keyframe's slot and the training steps. `counts`: [steps pending, step budget].
+    keyframe test, the keyframe's slot and the training steps (`pending` steps owed before the frame).
 
     Returns the new replay window and state and, as one float32 array (one host sync), [loss of the last
     step, keyframe, steps run, test rays explained, steps pending, keyframes stored].
     """
-    c, n_recent = config, config.samples.n_recent
+    n_recent = cfg.n_recent
+    steps_keyframe, steps_frame, budget, needed = schedule.steps
     o, d = frame[:, 0:3], frame[:, 3:6]
     D, back, t0, t1 = (frame[:, i] for i in range(6, 10))
     n = jnp.sum(t1 > t0).astype(jnp.int32)
     key, k_check, k_train = jax.random.split(replay.key, 3)
     # Keyframe test: how many test rays have a sphere-traced depth within keyframe_tol (0 before the
-    # first keyframe); a keyframe if count / keyframe_rays < keyframe_fraction (decided on the count).
-    N = c.keyframe_rays
-    idx = jax.random.randint(k_check, (N,), 0, n)
-    t = render_depth(params._replace(net=state.net), o[idx], d[idx], t0[idx], t1[idx], net_cfg=c.network)
-    n_explained = jnp.sum(jnp.abs(t - D[idx]) / D[idx] < c.keyframe_tol) * (replay.n_keyframes > 0)
-    is_kf = n_explained < sum(k / N < c.keyframe_fraction for k in range(N + 1))
+    # first keyframe); fewer than needed (count / keyframe_rays < keyframe_fraction): a keyframe.
+    idx = jax.random.randint(k_check, (keyframe_rays,), 0, n)
+    t = render_depth(params._replace(net=state.net), o[idx], d[idx], t0[idx], t1[idx], net_cfg=net_cfg)
+    n_explained = jnp.sum(jnp.abs(t - D[idx]) / D[idx] < schedule.keyframe_tol) * (replay.n_keyframes > 0)
+    is_kf = n_explained < needed
     # A new keyframe takes the next free slot, else replaces the best-explained (lowest loss) but the first.
     slots = jnp.arange(replay.keyframe_mask.shape[0])
     fl, n_kf = state.frame_loss, replay.n_keyframes
     replaceable = replay.keyframe_mask & (slots > n_recent)
-    has_free = n_kf < c.max_keyframes
+    has_free = n_kf < slots.shape[0] - n_recent  # max_keyframes
     kslot = jnp.where(has_free, n_recent + n_kf, jnp.argmin(jnp.where(replaceable, fl, jnp.inf)))
     keep_kf = is_kf & (has_free | jnp.any(replaceable))
-    rays = (o, d, D, back, t0, t1)
-    store = _write(replay.store, replay.n_frames % n_recent, rays, n)
-    store = _write(store, jnp.where(keep_kf, kslot, replay.n_frames % n_recent), rays, n)
+    rays, slot = (o, d, D, back, t0, t1), replay.n_frames % n_recent
+    store = _write(replay.store, slot, rays, n)
+    store = _write(store, jnp.where(keep_kf, kslot, slot), rays, n)  # no keyframe: slot again
     state = state._replace(frame_loss=jnp.where(keep_kf, fl.at[kslot].set(jnp.maximum(fl.max(), 1.0)), fl))
     kf_mask = replay.keyframe_mask | (keep_kf & (slots == kslot))
     n_kf = (n_kf + (keep_kf & has_free)).astype(jnp.int32)
     n_frames = replay.n_frames + 1
     recent = _recent_slots(n_frames, n_recent)
     # Training: the frame's steps plus those pending, at most the budget.
-    owed = counts[0] + jnp.where(is_kf, c.steps_keyframe, c.steps_frame)
-    steps = jnp.minimum(owed, counts[1])
-    state, loss = train_steps(state, params, store, recent, kf_mask, img, lp, steps, k_train, net_cfg=c.network,
-                              cfg=c.samples, optimizer=optimizer)  # fmt: skip
+    owed = pending + jnp.where(is_kf, steps_keyframe, steps_frame)
+    steps = jnp.minimum(owed, budget)
+    state, loss = train_steps(state, params, store, recent, kf_mask, img, lp, steps, k_train, net_cfg=net_cfg,
+                              cfg=cfg, optimizer=optimizer)  # fmt: skip
     info = jnp.stack([jnp.asarray(v, jnp.float32) for v in (loss, is_kf, steps, n_explained, owed - steps, n_kf)])
     return _Replay(store, recent, kf_mask, n_kf, n_frames, key), state, info
 
@@ -501,6 +518,7 @@ class OnlineMap:
         self._n_keyframes = 0
         self._pending = 0
         self._lp = c.loss_params()
+        self._schedule = _schedule(c, budget)
         self._no_image = _dummy_image()
         if warm_up:
             self._warm_up()
@@ -510,9 +528,8 @@ class OnlineMap:
         dropped) and train_steps (run for 0 steps) for the shapes they see. Consumes no PRNG key."""
         c = self.config
         fresh = _empty_replay(self.n_slots, c, jax.random.fold_in(self._replay.key, 0))
-        out = _online_update(fresh, self._state, self._params, np.zeros((c.rays_stored, _RAY_COLUMNS), np.float32),
-                             np.zeros(2, np.int32), self._lp, self._no_image, config=c, optimizer=_OPTIMIZER)  # fmt: skip
-        jax.block_until_ready(out)
+        frame = np.zeros((c.rays_stored, _RAY_COLUMNS), np.float32)
+        jax.block_until_ready(self._device_update(fresh, frame, 0, _schedule(c, 0)))
         jax.block_until_ready(self._train_steps(0, self._key))
 
     @property
@@ -536,14 +553,18 @@ class OnlineMap:
         except BadFrameError as err:
             warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=2)
             return UpdateInfo(False, False, 0, float("nan"), float("nan"), self._pending)
-        budget = _NO_BUDGET if c.max_steps_per_update is None else c.max_steps_per_update
-        self._replay, self._state, info = _online_update(
-            self._replay, self._state, self._params, _packed(rays), np.asarray([self._pending, budget], np.int32),
-            self._lp, self._no_image, config=c, optimizer=_OPTIMIZER)  # fmt: skip
+        self._replay, self._state, info = self._device_update(self._replay, _packed(rays), self._pending,
+                                                              self._schedule)  # fmt: skip
         loss, is_kf, steps, n_explained, pending, n_kf = np.asarray(info).tolist()
         self.n_frames += 1
         self._pending, self._n_keyframes = int(pending), int(n_kf)
         return UpdateInfo(True, bool(is_kf), int(steps), loss, n_explained / c.keyframe_rays, self._pending)
+
+    def _device_update(self, replay: _Replay, frame: np.ndarray, pending: int, schedule: _Schedule):
+        c = self.config
+        return _online_update(replay, self._state, self._params, frame, np.int32(pending), schedule, self._lp,
+                              self._no_image, net_cfg=c.network, cfg=c.samples, keyframe_rays=c.keyframe_rays,
+                              optimizer=_OPTIMIZER)  # fmt: skip
 
     def _train_steps(self, n_steps: int, key):
         c, r = self.config, self._replay
