@@ -151,7 +151,7 @@ def profile_updates(cfg: S.MapConfig, frames, shape) -> dict:
     ms: dict = {k: [] for k in ("frame_rays", "update_no_steps", "keyframe_test", "train_call", "update", "step")}
     for i, f in enumerate(frames):
         t0 = time.perf_counter()
-        packed = M._packed(M.frame_rays(f, region, c, rng, closing=False, image=False)[1])
+        packed = M.frame_rays(f, region, c, rng, closing=False, image=False)[1].packed
         t_rays = time.perf_counter() - t0
         copy = _block(jax.tree_util.tree_map(jnp.copy, om._replay))
         t0 = time.perf_counter()

@@ -84,7 +84,8 @@ class Region:
         return np.asarray(self.center) + np.asarray(self.half_extent)
 
     def contains(self, p: np.ndarray, tol: float = 0.0) -> np.ndarray:
-        return np.all((p >= self.lo - tol) & (p <= self.hi + tol), axis=-1)
+        inside = (p >= self.lo - tol) & (p <= self.hi + tol)
+        return inside[..., 0] & inside[..., 1] & inside[..., 2]  # faster than all(axis=-1) on (N, 3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,16 +160,20 @@ def prior_samples(config: MapConfig) -> SampleConfig:
                                n_back=config.prior_back, n_region=config.prior_region)  # fmt: skip
 
 
+_RAY_COLUMNS = 10  # origin (3), direction (3), depth, back, t_near, t_far
+
+
 class FrameRays(NamedTuple):
-    origin: np.ndarray
-    direction: np.ndarray
-    depth: np.ndarray
-    back: np.ndarray
-    t_near: np.ndarray
-    t_far: np.ndarray
-    n_object: int
-    points_object: np.ndarray  # (n, 3) measured object points
-    back_object: np.ndarray  # (n, 3) assumed back points (prior) or empty
+    """A frame's stored rays, padded to rays_stored, as one (R, 10) float32 array (one host -> device copy)."""
+
+    packed: np.ndarray
+
+    origin = property(lambda self: self.packed[:, 0:3])
+    direction = property(lambda self: self.packed[:, 3:6])
+    depth = property(lambda self: self.packed[:, 6])
+    back = property(lambda self: self.packed[:, 7])
+    t_near = property(lambda self: self.packed[:, 8])
+    t_far = property(lambda self: self.packed[:, 9])
 
 
 def check_frame(frame: Frame, name: str = "frame") -> None:
@@ -190,7 +195,9 @@ def _ray_box(o, d, lo, hi):
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / np.where(np.abs(d) < 1e-12, 1e-12, d)
     t1, t2 = (lo - o) * inv, (hi - o) * inv
-    return np.maximum(np.minimum(t1, t2).max(-1), 0.0), np.maximum(t1, t2).min(-1)
+    enter, leave = np.minimum(t1, t2), np.maximum(t1, t2)
+    enter = np.maximum(np.maximum(enter[:, 0], enter[:, 1]), enter[:, 2])  # faster than max(-1) on (N, 3)
+    return np.maximum(enter, 0.0), np.minimum(np.minimum(leave[:, 0], leave[:, 1]), leave[:, 2])
 
 
 def host_rng(key) -> np.random.Generator:
@@ -213,7 +220,7 @@ def frame_rays(frame: Frame, region: Region | None, config: MapConfig, rng: np.r
     p, d = backproject(frame)
     T = np.asarray(frame.T_world_cam, float)
     o = np.broadcast_to(T[:3, 3], p.shape)
-    D = np.linalg.norm(p - o, axis=-1)
+    D = np.sqrt(np.einsum("ij,ij->i", p - o, p - o))
     is_obj = np.ones(len(p), bool) if region is None else region.contains(p, 1e-6)
     n_obj = int(is_obj.sum())
     if n_obj < config.min_object_rays:
@@ -233,22 +240,15 @@ def frame_rays(frame: Frame, region: Region | None, config: MapConfig, rng: np.r
         region = Region.from_points(np.concatenate([p[is_obj], back_pts]), config.region_margin)
         is_obj = region.contains(p, 1e-6)
     t0, t1 = _ray_box(o, d, region.lo, region.hi)
-    hits = (t1 > t0) & (t0 < D)
-    far = np.where(back < 0.5 * BIG, back, D) + config.behind
-    t_far = np.minimum(far, t1)
-    keep = np.flatnonzero(hits)
+    keep = np.flatnonzero((t1 > t0) & (t0 < D))
     if len(keep) > config.rays_stored:
         keep = keep[np.sort(rng.choice(len(keep), config.rays_stored, replace=False))]
-    n = len(keep)
-    R = config.rays_stored
-
-    def pad(a, fill=0.0):
-        out = np.full((R,) + a.shape[1:], fill, np.float32)
-        out[:n] = a[keep]
-        return out
-
-    rays = FrameRays(pad(o), pad(d), pad(D, 1.0), pad(back, BIG), pad(t0), pad(np.maximum(t_far, t0)), n,
-                     p[is_obj], back_pts)  # fmt: skip
+    Dk, bk, t0k = D[keep], back[keep], t0[keep]
+    t_far = np.maximum(np.minimum(np.where(bk < 0.5 * BIG, bk, Dk) + config.behind, t1[keep]), t0k)
+    packed = np.zeros((config.rays_stored, _RAY_COLUMNS), np.float32)
+    packed[:, 6:8] = (1.0, BIG)  # padding: depth 1, no back surface, empty [t_near, t_far]
+    packed[: len(keep)] = np.column_stack([o[keep], d[keep], Dk, bk, t0k, t_far])
+    rays = FrameRays(packed)
     if not image:
         return region, rays, None
     # Projection image (prior): front and back z-depth per pixel; background surfaces have no inside.
@@ -374,15 +374,6 @@ class UpdateInfo(NamedTuple):
     loss: float  # mean loss of the last step (NaN if skipped or no step ran)
     explained: float  # keyframe check: fraction of test rays whose rendered depth was within tolerance
     pending: int = 0  # steps owed after this update (carried over under MapConfig.max_steps_per_update)
-
-
-_RAY_COLUMNS = 10  # a frame's rays packed as (R, 10): origin, direction, depth, back, t_near, t_far
-
-
-def _packed(rays: FrameRays) -> np.ndarray:
-    """A frame's padded rays as one (R, 10) float32 array (one host -> device copy per update)."""
-    columns = np.stack([rays.depth, rays.back, rays.t_near, rays.t_far], axis=-1)
-    return np.concatenate([rays.origin, rays.direction, columns], axis=-1, dtype=np.float32)
 
 
 class _Schedule(NamedTuple):
@@ -553,7 +544,7 @@ class OnlineMap:
         except BadFrameError as err:
             warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=2)
             return UpdateInfo(False, False, 0, float("nan"), float("nan"), self._pending)
-        self._replay, self._state, info = self._device_update(self._replay, _packed(rays), self._pending,
+        self._replay, self._state, info = self._device_update(self._replay, rays.packed, self._pending,
                                                               self._schedule)  # fmt: skip
         loss, is_kf, steps, n_explained, pending, n_kf = np.asarray(info).tolist()
         self.n_frames += 1
