@@ -234,6 +234,8 @@ def test_sweeping_weights_and_parameters_does_not_recompile():
         om._state.opt_state.hyperparams["learning_rate"] = jnp.asarray(w * 1e-3, jnp.float32)
         om.train(2)
         om.update(sc.views(shape, 10)[i + 1])
+    budgeted = S.OnlineMap(_region(shape), dataclasses.replace(CFG, max_steps_per_update=3, keyframe_tol=0.2))
+    assert budgeted.update(sc.views(shape, 10)[0]).steps == 3  # another schedule: same compilation
     assert (T.train_steps._cache_size(), M._online_update._cache_size()) == n0
 
     @jax.jit
