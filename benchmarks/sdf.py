@@ -11,9 +11,10 @@ prior fit is scaled by (steps / N), an update gets its left-out steps added at t
 such numbers are marked "scaled". `--budget N` sets `MapConfig.max_steps_per_update` (the steps a
 frame asks for beyond N are carried over to the next updates; the steps still pending after the stream
 are reported); `--matmul bfloat16` sets `NetworkConfig.matmul_dtype`; `--profile` times the phases of
-`OnlineMap.update` (see `profile_updates`) on a second map over the same stream. `--study` trains candidate
-designs on the same stream until the median |phi| on the observed surface and the median normal
-error reach a target and reports the training time to get there (speed at equal accuracy).
+`OnlineMap.update` (see `profile_updates`; not scaled under `--max-steps`) on a second map over the
+same stream. `--study` trains candidate designs on the same stream until the median |phi| on the
+observed surface and the median normal error reach a target and reports the training time to get
+there (speed at equal accuracy).
 Runs unchanged on a GPU (the JSON records the backend and device).
 """
 
@@ -58,7 +59,7 @@ def _accuracy(sdf_map, shape, frames):
 
 
 def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: int | None,
-                 online_only: bool = False) -> dict:  # fmt: skip
+                 online_only: bool = False, profile: bool = False) -> dict:  # fmt: skip
     out: dict = {"preset": name, "network": dataclasses.asdict(cfg.network), "samples": dataclasses.asdict(cfg.samples),
                  "points_per_step": cfg.samples.points_per_step}  # fmt: skip
     scale = lambda n: 1.0 if cap is None or n <= cap else n / cap  # noqa: E731
@@ -114,6 +115,8 @@ def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: i
     out["update_keyframe_s"] = float(rest[kf].mean()) if kf.any() else None
     out["n_keyframes"] = int(sum(kfs))
     out["update_scaled"] = bool(any(missing))
+    if profile:
+        out["profile_ms"] = profile_updates(oc, frames, shape)
     # Queries.
     rng = np.random.default_rng(0)
     mp = om.map
@@ -251,10 +254,8 @@ def main(argv=None) -> int:
                     pc = dataclasses.replace(pc, max_steps_per_update=budget)
                 if mm != "none":
                     pc = dataclasses.replace(pc, network=dataclasses.replace(pc.network, matmul_dtype=mm))
-                r = bench_preset(p, pc, frames, shape, args.quick, cap, args.online_only)
+                r = bench_preset(p, pc, frames, shape, args.quick, cap, args.online_only, args.profile)
                 r["budget"], r["matmul_dtype"] = budget, None if mm == "none" else mm
-                if args.profile:
-                    r["profile_ms"] = profile_updates(pc, frames, shape)
                 results.append(r)
     hdr = (f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
            f"{'(median)':>8s} {'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
