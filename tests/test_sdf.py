@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from osvp_jax import sdf as S
+from osvp_jax.sdf import maps as M
 from osvp_jax.sdf import network as N
 from osvp_jax.sdf import training as T
 from tests import sdf_scenes as sc
@@ -216,7 +217,8 @@ def test_a_nonfinite_step_is_not_applied():
     om = S.OnlineMap(_region(shape), CFG, jax.random.key(0))
     om.update(sc.views(shape, 10)[0])
     before = jax.tree_util.tree_leaves(om.map.params)
-    om._rays["origin"][:] = np.nan  # bypasses the frame checks on purpose
+    store = om._replay.store  # poisoned on the device: bypasses the frame checks on purpose
+    om._replay = om._replay._replace(store=store._replace(origin=jnp.full_like(store.origin, jnp.nan)))
     assert np.isnan(om.train(3))
     after = jax.tree_util.tree_leaves(om.map.params)
     assert all(np.array_equal(x, y) for x, y in zip(before, after))
@@ -226,12 +228,15 @@ def test_sweeping_weights_and_parameters_does_not_recompile():
     shape = sc.Sphere()
     om = S.OnlineMap(_region(shape), CFG, jax.random.key(0))
     om.update(sc.views(shape, 10)[0])
-    n0 = T.train_steps._cache_size()
-    for w in (0.1, 0.5):
+    n0 = T.train_steps._cache_size(), M._online_update._cache_size()
+    for i, w in enumerate((0.1, 0.5)):
         om._lp = dataclasses.replace(CFG, eik_weight=w, truncation=0.02 + w / 10).loss_params()
         om._state.opt_state.hyperparams["learning_rate"] = jnp.asarray(w * 1e-3, jnp.float32)
         om.train(2)
-    assert T.train_steps._cache_size() == n0
+        om.update(sc.views(shape, 10)[i + 1])
+    budgeted = S.OnlineMap(_region(shape), dataclasses.replace(CFG, max_steps_per_update=3, keyframe_tol=0.2))
+    assert budgeted.update(sc.views(shape, 10)[0]).steps == 3  # another schedule: same compilation
+    assert (T.train_steps._cache_size(), M._online_update._cache_size()) == n0
 
     @jax.jit
     def consumer(sdf_fn, x):
@@ -271,3 +276,21 @@ def test_step_budget_carries_keyframe_steps_over():
     assert info.steps == CFG.steps_keyframe and info.pending == plain.pending_steps == 0
     with pytest.raises(ValueError, match="max_steps_per_update"):
         S.OnlineMap(_region(shape), dataclasses.replace(CFG, max_steps_per_update=0))
+
+
+def test_keyframes_beyond_max_replace_all_but_the_first():
+    """With every frame a keyframe and 2 keyframe slots: the first keyframe stays, later ones take the
+    second slot; a map taken before an update stays usable (the update donates only the ray store)."""
+    shape = sc.Sphere()
+    frames = sc.views(shape, 4, 40, 30)
+    cfg = dataclasses.replace(CFG, max_keyframes=2, keyframe_fraction=1.01, steps_keyframe=1, steps_frame=1)
+    om = S.OnlineMap(_region(shape), cfg, jax.random.key(0))
+    first_slot = cfg.samples.n_recent
+    om.update(frames[0])
+    first = np.asarray(om._replay.store.direction[first_slot])
+    before = om.map
+    infos = [om.update(f) for f in frames[1:]]
+    assert all(i.keyframe for i in infos) and om.n_keyframes == 2
+    np.testing.assert_array_equal(np.asarray(om._replay.store.direction[first_slot]), first)
+    assert np.asarray(om._replay.keyframe_mask).sum() == 2
+    assert np.isfinite(np.asarray(before.phi(np.zeros((2, 3))))).all()
