@@ -54,11 +54,19 @@ def test_metrics_are_finite_and_in_range(sphere_runs):
 
 
 def test_ours_beats_dm_osvp_on_the_sphere(sphere_runs):
+    """MDE against the baseline. MOE is not compared on a sphere: DM-OSVP's cameras look at the
+    (estimated) centre, and on a sphere the surface normal at any camera position points there, so
+    the baseline's orientation is exact by construction. Ours must look along the normal on most of
+    its path instead (the mean also holds the reconfiguration moves between IK branches)."""
     _, out, dm = sphere_runs
     ours = json.loads((out / "metrics.json").read_text())
     assert dm.status == "ok", dm.reason
     assert ours["mde_m"] < dm.metrics["mde_m"]
-    assert ours["moe"] < dm.metrics["moe"]
+    from osvp_jax import metrics, world
+
+    gt = world.GroundTruth.from_scene(world.make_scene("sphere"))
+    e_orient = metrics.orientation_errors(np.load(out / "trajectory.npz")["T_world_cam"], gt.normals)
+    assert np.median(e_orient) < 0.01  # 1 - cos: within 8 degrees of the normal at the median
 
 
 def test_a_bad_mesh_fails_cleanly(tmp_path):
