@@ -206,12 +206,14 @@ class ObservedPoints:
         self.all_points.append(p.astype(np.float32))
         normals = point_normals(p, np.asarray(frame.T_world_cam)[:3, 3])
         keys = np.floor(p / self.config.observed_voxel).astype(np.int64)
+        _, first = np.unique(keys, axis=0, return_index=True)  # the frame's first point in each voxel
         new = 0
-        for key, point, normal in zip(map(tuple, keys), p, normals):
+        for i in np.sort(first):  # in the frame's order
+            key = tuple(keys[i])
             if key not in self._keys:
                 self._keys[key] = len(self._points)
-                self._points.append(point)
-                self._normals.append(normal)
+                self._points.append(p[i])
+                self._normals.append(normals[i])
                 new += 1
         return new
 
