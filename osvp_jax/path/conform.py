@@ -1,20 +1,20 @@
-"""Conform the interpolated poses to the prior's standoff surface {x : phi(x) = d*} (an extension).
+"""Conform the interpolated poses to the prior's standoff surface {x : |phi(x)| = d*} (an extension).
 
 The paper's initial path (Sec. IV-C) interpolates between the views on a sphere about the prior's
-centre; only the online replanning (Sec. IV-D) then pulls it to d* from the surface. Between views
-60 degrees apart that chord passes centimetres off d* wherever the object is not a sphere, and the
-replanner, a few iterations per window, recovers only part of it. With the prior's SDF phi known
-before the robot moves, each interpolated position is projected onto the standoff surface by Newton
-steps along the autodiff normal n = grad phi / |grad phi|,
+centre c; only the online replanning (Sec. IV-D) then pulls it to d* from the surface. Between views
+60 degrees apart that chord passes centimetres off d* wherever the object is not a sphere. With the
+prior's SDF phi known before the robot moves, each interpolated position p is moved along its ray
+from c, u = (p - c) / |p - c|, to the radius r where |phi(c + r u)| = d* (bisection, so the result
+is continuous along the path wherever the standoff surface is star-shaped about c, unlike a
+nearest-point projection, which jumps across the creases over concave parts), and the optical axis
+is set to z = -n, n = grad phi / |grad phi| by autodiff, the direction of Eqs. (4)-(5). The views
+themselves stay exact: where a view is not on the standoff surface, its offset fades out
+(smoothstep) over `blend_length`, or 3 times the offset if longer, of arc on each side. The y axis
+keeps the interpolated one, projected orthogonal to the new z.
 
-    p <- p - (phi(p) - d*) n(p),
-
-alternated with a Laplacian smoothing of the positions along the path (creases of the offset surface
-over concave parts would otherwise become kinks), and the optical axis is set to z = -n(p), the
-direction of Eqs. (4)-(5). The views themselves stay exact: where a view is not on the standoff
-surface, its offset fades out (smoothstep) over `blend_length`, or 3 times the offset if longer, of
-arc on each side. The y axis keeps the
-interpolated one, projected orthogonal to the new z.
+Measured (dragon, seed 0): the initial poses' true MDE fell 58 -> 40 mm, but the path IK bridged
+more branch switches and the executed path was worse, so the pipeline leaves it off by default
+(`PipelineConfig.conform`).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ class ConformConfig:
 
     n_bisect: int = 24  # bisection steps along each radial line
     blend_length: float = 0.05  # [m] of arc (at least 3x the offset) over which a view's offset from d* fades
-    max_shift: float = 0.15  # [m] a pose moved farther than this keeps its interpolated position
+    max_shift: float = 0.15  # [m] farthest outward move along a ray (the bisection's upper bound)
 
     def __post_init__(self):
         if not self.n_bisect >= 1:
@@ -58,7 +58,7 @@ def _normals(phi, p):
 
 
 @functools.partial(jax.jit, static_argnames="config")
-def _conform(phi, p, center, fixed, d_star, config: ConformConfig):
+def _conform(phi, p, center, d_star, config: ConformConfig):
     """Radial bisection: per pose, r in [0, |p - c| + max_shift] with phi(c + r u) = d*, u = (p - c)/|p - c|."""
     rel = p - center
     u = _unit(rel)
@@ -71,8 +71,7 @@ def _conform(phi, p, center, fixed, d_star, config: ConformConfig):
         return jnp.where(outside, lo, mid), jnp.where(outside, mid, hi)
 
     lo, hi = jax.lax.fori_loop(0, config.n_bisect, step, (jnp.zeros_like(r0), r0 + config.max_shift))
-    r = jnp.where(fixed, r0, 0.5 * (lo + hi))
-    p = center + r[:, None] * u
+    p = center + (0.5 * (lo + hi))[:, None] * u
     value, n = _normals(phi, p)
     return p, -jnp.sign(value)[:, None] * n, value
 
@@ -102,7 +101,7 @@ def conform_to_standoff(path: PosePath, phi, center, d_star: float, config: Conf
     dtype = jnp.float32
     c = jnp.asarray(center, dtype)
     pad = lambda x: jnp.asarray(np.concatenate([x, np.repeat(x[-1:], m - len(x), axis=0)]), dtype)  # noqa: E731
-    p, z, _ = _conform(phi, pad(p0), c, jnp.zeros(m, bool), jnp.asarray(d_star, dtype), config)
+    p, z, _ = _conform(phi, pad(p0), c, jnp.asarray(d_star, dtype), config)
     p, z = np.asarray(p, np.float64)[:K], np.asarray(z, np.float64)[:K]
     # each view's own offset from the standoff surface fades out along the arc on both sides
     dp = p0[vi] - p[vi]

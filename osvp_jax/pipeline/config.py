@@ -47,6 +47,10 @@ class ExecutionConfig:
     surface_tau: float = 0.004  # [m] softness of its nearest distance
     speed: float = 0.1  # [m/s] camera speed along the path (frame time stamps only)
 
+    def __post_init__(self):
+        if not (self.update_fractions and all(0 < f <= 1 for f in self.update_fractions)):
+            raise ValueError(f"ExecutionConfig.update_fractions must be fractions in (0, 1], got {self.update_fractions}")
+
 
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
