@@ -602,8 +602,8 @@ def run_campaign(
 
     The work runs in the order seed, object, method, so an interrupted campaign leaves whole
     (object, seed) groups, every object with (nearly) the same initial views. Returns a
-    `CampaignResult`. Raises ValueError for an
-    unknown method, trials < 1, or an out_dir/results.csv with other columns (left untouched);
+    `CampaignResult`. Raises ValueError for an unknown method, trials < 1, or an
+    out_dir/results.csv with other columns (left untouched);
     KeyboardInterrupt (and other BaseExceptions) stop the campaign after writing the table of what
     is done; the rows of finished trials are kept.
     """

@@ -43,6 +43,13 @@ class Intrinsics:
         """The 3 x 3 camera matrix."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def project(self, p_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel coordinates (u, v) (...,) of camera-frame points (..., 3), continuous (pixel centres at
+        integers). Points with z <= 1e-9 (at or behind the camera) get finite values; mask them by z."""
+        z = p_cam[..., 2]
+        zs = np.where(z > 1e-9, z, 1.0)
+        return self.fx * p_cam[..., 0] / zs + self.cx, self.fy * p_cam[..., 1] / zs + self.cy
+
     def pixel_directions(self) -> np.ndarray:
         """Camera-frame directions (x/z, y/z, 1) through every pixel centre, (height, width, 3)."""
         u = np.arange(self.width, dtype=np.float64)

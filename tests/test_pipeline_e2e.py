@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from osvp_jax import cli, experiment
+from osvp_jax import cli, experiment, metrics, world
 
 
 
@@ -62,8 +62,6 @@ def test_ours_beats_dm_osvp_on_the_sphere(sphere_runs):
     ours = json.loads((out / "metrics.json").read_text())
     assert dm.status == "ok", dm.reason
     assert ours["mde_m"] < dm.metrics["mde_m"]
-    from osvp_jax import metrics, world
-
     gt = world.GroundTruth.from_scene(world.make_scene("sphere"))
     e_orient = metrics.orientation_errors(np.load(out / "trajectory.npz")["T_world_cam"], gt.normals)
     assert np.median(e_orient) < 0.01  # 1 - cos: within 8 degrees of the normal at the median

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from osvp_jax.path.interpolate import PosePath, _bucket, quaternions_wxyz
+from osvp_jax.path.interpolate import PosePath, _bucket, _normalize, quaternions_wxyz
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,24 +44,18 @@ class ConformConfig:
             raise ValueError(f"ConformConfig blend_length and max_shift must be > 0 m, got {self}")
 
 
-def _unit(v):
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = sq > 1e-18
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
 def _normals(phi, p):
     """phi(p) (N,) and n(p) = grad phi / |grad phi| (N, 3) by autodiff (zero where grad phi ~ 0)."""
     value, vjp = jax.vjp(phi, p)
     (grad,) = vjp(jnp.ones_like(value))
-    return value, _unit(grad)
+    return value, _normalize(grad, 0.0)
 
 
 @functools.partial(jax.jit, static_argnames="config")
 def _conform(phi, p, center, d_star, config: ConformConfig):
     """Radial bisection: per pose, r in [0, |p - c| + max_shift] with phi(c + r u) = d*, u = (p - c)/|p - c|."""
     rel = p - center
-    u = _unit(rel)
+    u = _normalize(rel, 0.0)
     r0 = jnp.linalg.norm(rel, axis=1)
 
     def step(_, bounds):
@@ -73,7 +67,7 @@ def _conform(phi, p, center, d_star, config: ConformConfig):
     lo, hi = jax.lax.fori_loop(0, config.n_bisect, step, (jnp.zeros_like(r0), r0 + config.max_shift))
     p = center + (0.5 * (lo + hi))[:, None] * u
     value, n = _normals(phi, p)
-    return p, -jnp.sign(value)[:, None] * n, value
+    return p, -jnp.sign(value)[:, None] * n
 
 
 def _arc_to_views(p: np.ndarray, view_index: np.ndarray):
@@ -101,7 +95,7 @@ def conform_to_standoff(path: PosePath, phi, center, d_star: float, config: Conf
     dtype = jnp.float32
     c = jnp.asarray(center, dtype)
     pad = lambda x: jnp.asarray(np.concatenate([x, np.repeat(x[-1:], m - len(x), axis=0)]), dtype)  # noqa: E731
-    p, z, _ = _conform(phi, pad(p0), c, jnp.asarray(d_star, dtype), config)
+    p, z = _conform(phi, pad(p0), c, jnp.asarray(d_star, dtype), config)
     p, z = np.asarray(p, np.float64)[:K], np.asarray(z, np.float64)[:K]
     # each view's own offset from the standoff surface fades out along the arc on both sides
     dp = p0[vi] - p[vi]

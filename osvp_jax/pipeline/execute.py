@@ -194,7 +194,8 @@ def execute_path(
                 with warnings.catch_warnings():  # counted in the messages instead of one warning per frame
                     warnings.simplefilter("ignore", UserWarning)
                     info = online_map.update(frame)
-                carving.add(frame)
+                if replan:  # the carved prior feeds only the replanner's SDF
+                    carving.add(frame)
                 if info.used:
                     observed.add(frame)
                 else:

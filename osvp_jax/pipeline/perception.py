@@ -175,11 +175,8 @@ class FreeSpaceCarving:
         p = (self.points - T[:3, 3]) @ T[:3, :3]  # camera frame
         k = frame.intrinsics
         z = p[:, 2]
-        in_front = z > 1e-6
-        zs = np.where(in_front, z, 1.0)
-        u = np.round(k.fx * p[:, 0] / zs + k.cx).astype(np.int64)
-        v = np.round(k.fy * p[:, 1] / zs + k.cy).astype(np.int64)
-        inside = in_front & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        u, v = (np.round(x).astype(np.int64) for x in k.project(p))
+        inside = (z > 1e-6) & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
         depth = np.asarray(frame.depth, np.float64)[np.clip(v, 0, k.height - 1), np.clip(u, 0, k.width - 1)]
         measured = inside & np.isfinite(depth) & (depth > 0)
         carved = measured & (depth > z + self.margin) & ~self.free

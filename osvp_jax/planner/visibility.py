@@ -42,9 +42,7 @@ def in_view(T_world_cam: np.ndarray, prior: Prior, config: VisibilityConfig) -> 
     p_cam = np.einsum("mji,mnj->mni", R, rel)
     z = p_cam[..., 2]
     K = config.intrinsics
-    zs = np.where(z > 1e-9, z, 1.0)
-    u = K.fx * p_cam[..., 0] / zs + K.cx
-    v = K.fy * p_cam[..., 1] / zs + K.cy
+    u, v = K.project(p_cam)
     inside = (z >= config.near) & (z <= config.far) & (u >= -0.5) & (u <= K.width - 0.5)
     inside &= (v >= -0.5) & (v <= K.height - 0.5)
     dist = np.linalg.norm(rel, axis=-1)
