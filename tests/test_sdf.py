@@ -100,6 +100,22 @@ def test_voxelization_matches_mesh(prior):
     assert np.median(np.abs(np.asarray(mp.phi(mesh.vertices)))) < 1e-3
 
 
+def test_observed_part_keeps_the_faces_near_observed_points():
+    import trimesh
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    # observe the upper cap z >= 0.05 (a spherical cap of height h = 0.05: area 2 pi r h, a quarter)
+    seen = sphere.vertices[sphere.vertices[:, 2] >= 0.05]
+    r = sphere.edges_unique_length.max()  # every face centroid of the cap lies within r of a cap vertex
+    part = S.observed_part(sphere, seen, radius=r)
+    assert part.triangles_center[:, 2].min() > 0.05 - r  # nothing below the rim's band
+    # the cap plus a band of width <= r below its rim (2 pi R r of the sphere's 4 pi R^2)
+    assert 0.25 - 0.005 < part.area / sphere.area < 0.25 + r / 0.2 + 0.005
+    assert len(S.observed_part(sphere, np.zeros((0, 3)), radius=0.01).faces) == 0
+    with pytest.raises(ValueError, match="radius"):
+        S.observed_part(sphere, seen, radius=0.0)
+
+
 def test_isdf_network_matches_numpy_forward(x64):
     cfg = S.isdf_network()
     params = S.init_params(cfg, jax.random.key(3), (0.1, 0.2, 0.3), (1.0, 1.0, 1.0), dtype=jnp.float64)

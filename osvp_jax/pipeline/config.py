@@ -74,6 +74,10 @@ class PipelineConfig:
     execution: ExecutionConfig = ExecutionConfig()
     prior_voxel: float = 0.006  # [m] voxels of M_p for the planner's surface points
     mesh_voxel: float = 0.004  # [m] marching-cubes voxels of the meshes
+    # the reconstruction keeps M_c's surface within this distance of an observed point (sdf.observed_part);
+    # the rest is the network's guess where no ray reached (plant, seed 0: 87% of the mesh's area for ours,
+    # 72% for DM-OSVP, 40-80 mm from the object). None: the whole marching-cubes mesh
+    reconstruction_radius: float | None = 0.01
     max_joint_step: float = 0.1  # [rad] larger steps of the initial joint path are bridged (bridge_jumps)
     freeze_bridges: bool = False  # keep the bridges (and 2 waypoints around them) out of the replanning
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
@@ -84,6 +88,10 @@ class PipelineConfig:
         w, h = self.image
         if not (isinstance(w, int) and isinstance(h, int) and w >= 16 and h >= 12):
             raise ValueError(f"PipelineConfig.image must be (width, height) ints >= (16, 12), got {self.image}")
+        if self.reconstruction_radius is not None and not self.reconstruction_radius > 0:
+            raise ValueError(
+                f"PipelineConfig.reconstruction_radius must be > 0 m or None, got {self.reconstruction_radius}"
+            )
 
     def planner_config(self) -> PlannerConfig:
         """The planner config with the view space's standoff set to d*."""

@@ -27,7 +27,7 @@ from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object
 from osvp_jax.pipeline.blend import surface_sdf
 from osvp_jax.pipeline.perception import mirrored_points, segmented
 from osvp_jax.planner import Prior, ViewPlan, plan_views
-from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior
+from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior, observed_part
 
 
 class PlanningError(RuntimeError):
@@ -59,7 +59,8 @@ def plan_ours(ctx: PlanContext) -> ViewPlan:
 @dataclasses.dataclass(frozen=True, eq=False)
 class PipelineResult:
     """One run: the initial frame, M_p (SDF and planner prior), the plan, the initial paths, the
-    execution, M_c at the end with its mesh (None if it has no surface) and the fused point cloud
+    execution, M_c at the end, the reconstruction (M_c's mesh where observed, see
+    PipelineConfig.reconstruction_radius; None if there is no surface) and the fused point cloud
     (P, 3) of all frames' object points; timings [s] (planning_s: initial frame to initial joint
     path; total_s: everything) and messages."""
 
@@ -186,17 +187,23 @@ def run_pipeline(
     _progress(progress, "reconstruction")
     t0 = time.perf_counter()
     final_map = online.map
+    cloud = observed.cloud()
     try:
         recon = final_map.mesh(voxel_size=config.mesh_voxel)
     except ValueError as err:
         recon = None
         messages.append(f"M_c has no surface to mesh: {err}")
+    if recon is not None and config.reconstruction_radius is not None:
+        recon = observed_part(recon, cloud, config.reconstruction_radius)
+        if len(recon.faces) == 0:
+            recon = None
+            messages.append(f"M_c has no surface within {config.reconstruction_radius} m of an observed point")
     timings["reconstruction"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
     return PipelineResult(
         method=method, initial_frame=frame0, region=region, prior_map=prior_map, prior=prior, plan=plan,
         pose_path=poses, joint_path=joint_path, execution=execution, final_map=final_map, reconstruction=recon,
-        cloud=observed.cloud(), timings=timings, messages=tuple(messages),
+        cloud=cloud, timings=timings, messages=tuple(messages),
     )  # fmt: skip
 
 

@@ -66,6 +66,25 @@ def extract_mesh(sdf_map, voxel_size: float = 0.004) -> trimesh.Trimesh:
     return mesh
 
 
+def observed_part(mesh: trimesh.Trimesh, points: np.ndarray, radius: float) -> trimesh.Trimesh:
+    """The faces of `mesh` whose centroid lies within `radius` [m] of an observed point (P, 3).
+
+    A map learned from depth frames has a zero level set also where no ray ever reached (the back of
+    the region, the object's underside): the network's unconstrained guess there. Keeping only what
+    lies near the measured surface is the reconstruction proper; an empty point set gives an empty mesh.
+    """
+    from scipy.spatial import cKDTree
+
+    if not radius > 0:
+        raise ValueError(f"radius must be positive, got {radius}")
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(points) == 0 or len(mesh.faces) == 0:
+        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int), process=False)
+    dist, _ = cKDTree(points).query(mesh.triangles_center, distance_upper_bound=radius)
+    part = mesh.submesh([np.nonzero(np.isfinite(dist))[0]], append=True)
+    return part if isinstance(part, trimesh.Trimesh) else trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int))
+
+
 @dataclasses.dataclass(frozen=True)
 class VoxelGrid:
     """Voxelized M_p for the view planner (Section III: M_p and its surface points P_surf)."""
