@@ -351,3 +351,31 @@ def test_bridge_jumps_interpolates_only_the_jumps():
     np.testing.assert_array_equal(qb[orig], q)
     assert np.abs(np.diff(qb, axis=0)).max() <= 0.1 + 1e-12
     np.testing.assert_allclose(qb[2:5, 3], [0.0875, 0.175, 0.2625])
+
+
+def test_look_at_bridges_keep_the_camera_on_the_centre(robot):
+    from osvp_jax.path import bridge_jumps, look_at_bridges
+
+    q_a = np.asarray(robot.home, np.float64)
+    T_a = np.asarray(robot.camera_pose(q_a), np.float64)
+    c = T_a[:3, 3] + 0.3 * T_a[:3, 2]  # q_a looks at c; q_b, a reconfiguration away, looks 75 deg off
+    q_b = q_a + np.array([0.9, 0.0, 0.0, 0.0, 1.0, 0.0, 1.2])
+    q = np.stack([q_a, q_a, q_b, q_b])
+    qb, orig = bridge_jumps(q, 0.1)
+    q2, orig2 = look_at_bridges(robot, qb, orig, c, table_height=0.0, max_step=0.1)
+
+    def look_error(Q):  # 1 - cos of the angle between the optical axis and the direction to c
+        T = np.asarray(robot.camera_pose(Q), np.float64)
+        u = c - T[:, :3, 3]
+        return 1.0 - np.einsum("ij,ij->i", T[:, :3, 2], u / np.linalg.norm(u, axis=1, keepdims=True)), T
+
+    np.testing.assert_array_equal(q2[orig2], q)  # the path's own waypoints are untouched
+    assert np.abs(np.diff(q2, axis=0)).max() <= 0.1 + 1e-9
+    e_lin, _ = look_error(qb[~orig])
+    e_opt, T_opt = look_error(q2[~orig2])
+    assert e_opt.mean() < 0.5 * e_lin.mean()
+    # the camera turns away only near q_b, where it must: the first half of the bridge looks at c
+    assert e_opt[: len(e_opt) // 2].max() < 0.01
+    assert T_opt[:, 2, 3].min() >= 0.05 - 0.01 and bool(robot.within_limits(q2).all())
+    q3, orig3 = look_at_bridges(robot, q[:2], np.ones(2, bool), c, table_height=0.0)  # no bridge: unchanged
+    np.testing.assert_array_equal(q3, q[:2])

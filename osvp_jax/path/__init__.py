@@ -5,12 +5,14 @@ into dense, evenly spaced poses and RelaxedIK-style IK to the joint-space initia
     joint_path = solve_joint_path(robot, poses, q_start, q_hints=plan.q)
 """
 
+from osvp_jax.path.bridge import BridgeConfig, look_at_bridges
 from osvp_jax.path.conform import ConformConfig, conform_to_standoff
 from osvp_jax.path.interpolate import InterpolationConfig, PosePath, densify, interpolate_batch, interpolate_pose
 from osvp_jax.path.interpolate import quaternions_wxyz
 from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, solve_joint_path
 
 __all__ = [
+    "BridgeConfig",
     "ConformConfig",
     "InterpolationConfig",
     "JointPath",
@@ -21,6 +23,7 @@ __all__ = [
     "densify",
     "interpolate_batch",
     "interpolate_pose",
+    "look_at_bridges",
     "quaternions_wxyz",
     "solve_joint_path",
 ]

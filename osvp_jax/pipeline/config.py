@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from osvp_jax.path import ConformConfig, InterpolationConfig, JointPathConfig
+from osvp_jax.path import BridgeConfig, ConformConfig, InterpolationConfig, JointPathConfig
 from osvp_jax.planner import PlannerConfig, ViewSpaceConfig
 from osvp_jax.replan import EnergyConfig, ReplanConfig
 from osvp_jax.sdf import MapConfig, cpu_preset
@@ -79,6 +79,9 @@ class PipelineConfig:
     # 72% for DM-OSVP, 40-80 mm from the object). None: the whole marching-cubes mesh
     reconstruction_radius: float | None = 0.01
     max_joint_step: float = 0.1  # [rad] larger steps of the initial joint path are bridged (bridge_jumps)
+    # the bridges reshaped so that the camera looks at the object's centre (path.look_at_bridges);
+    # None: the linear joint-space bridges
+    bridge: BridgeConfig | None = BridgeConfig()
     freeze_bridges: bool = False  # keep the bridges (and 2 waypoints around them) out of the replanning
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
 

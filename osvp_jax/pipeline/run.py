@@ -19,7 +19,8 @@ import trimesh
 
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
-from osvp_jax.path import JointPath, PosePath, bridge_jumps, conform_to_standoff, densify, solve_joint_path
+from osvp_jax.path import JointPath, PosePath, bridge_jumps, conform_to_standoff, densify, look_at_bridges
+from osvp_jax.path import solve_joint_path
 from osvp_jax.pipeline.config import PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.frames import backproject
@@ -165,6 +166,9 @@ def run_pipeline(
     if joint_path.success.mean() < 0.5:
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
+    if config.bridge is not None:
+        q_initial, original = look_at_bridges(robot, q_initial, original, plan.center, pc.table_height,
+                                              config.max_joint_step, config.bridge)  # fmt: skip
     # with freeze_bridges, the bridges and 2 waypoints on each side are not replanned (a reconfiguration
     # has no pose to fix); measured on the sphere, freezing them made MDE worse (30.9 vs 19.4 mm), so off
     frozen = None

@@ -1,0 +1,136 @@
+"""Reconfiguration bridges that keep the camera on the object (an extension of Sec. IV-C).
+
+Where the IK has to switch branches between two waypoints, `bridge_jumps` joins the two
+configurations by linear interpolation in joint space. The camera then sweeps wherever the arm
+happens to take it: measured on the Table I objects (seed 0), past the robot's base and below the
+table top, looking away from the object, and these few bridges gave 60-85% of the path's MOE.
+
+`look_at_bridges` reshapes each bridge's inner configurations, endpoints fixed, by gradient descent
+(optax Adam, one jitted scan for all bridges at once) on
+
+    E = n sum_i ||q_i - q_{i-1}||^2                       smoothness (n inner waypoints; the
+                                                            minimiser of this term alone is the
+                                                            linear bridge)
+      + w_look sum_i (1 - z_c(q_i) . u_i)                 u_i: unit vector from the camera to c
+      + w_pen sum_i [relu(z_min - p_z)^2 + relu(r_min - ||p - c||)^2 + joint-limit margins^2]
+
+so the camera looks at the object's centre c while the arm reconfigures, stays above the table and
+off the object. Afterwards, steps larger than `max_step` are split again by linear interpolation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from kinematics.model import Robot
+from osvp_jax.path.joint_path import bridge_jumps
+
+
+@dataclasses.dataclass(frozen=True)
+class BridgeConfig:
+    """Weights and steps of the bridge optimization."""
+
+    look_weight: float = 10.0  # w_look, against the smoothness term
+    penalty_weight: float = 1e3  # w_pen [1/m^2, 1/rad^2]
+    min_height: float = 0.05  # [m] above the table: the lowest camera position
+    min_center_distance: float = 0.15  # [m] r_min, the camera's closest approach to the centre
+    limit_margin: float = 0.05  # [rad] inside the joint limits
+    learning_rate: float = 0.02  # [rad] Adam step size
+    n_steps: int = 1000
+
+    def __post_init__(self):
+        for name in ("look_weight", "penalty_weight", "min_height", "min_center_distance", "limit_margin"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"BridgeConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not (self.learning_rate > 0 and isinstance(self.n_steps, int) and self.n_steps >= 1):
+            raise ValueError(f"BridgeConfig needs learning_rate > 0 and an int n_steps >= 1, got "
+                             f"{self.learning_rate}, {self.n_steps}")  # fmt: skip
+
+
+def _energy(inner, mask, q_a, q_b, robot: Robot, center, z_min, config: BridgeConfig):
+    """E of one bridge: inner (L, n) padded with q_b where mask is False."""
+    Q = jnp.concatenate([q_a[None], inner, q_b[None]])
+    n = jnp.maximum(mask.sum(), 1)
+    smooth = n * jnp.sum((Q[1:] - Q[:-1]) ** 2)
+    T = robot.camera_pose(inner)
+    p, z = T[:, :3, 3], T[:, :3, 2]
+    v = center - p
+    dist = jnp.linalg.norm(v, axis=-1)
+    look = 1.0 - jnp.sum(z * v, -1) / jnp.maximum(dist, 1e-6)
+    m = config.limit_margin
+    limits = jnp.sum(jax.nn.relu(robot.lower + m - inner) ** 2 + jax.nn.relu(inner - robot.upper + m) ** 2, -1)
+    pen = jax.nn.relu(z_min - p[:, 2]) ** 2 + jax.nn.relu(config.min_center_distance - dist) ** 2 + limits
+    return smooth + jnp.sum(mask * (config.look_weight * look + config.penalty_weight * pen))
+
+
+@functools.partial(jax.jit, static_argnames="config")
+def _optimize(inner, mask, q_a, q_b, robot: Robot, center, z_min, config: BridgeConfig):
+    """All bridges (B, L, n) at once; padded entries stay at q_b (their gradient is masked)."""
+    tx = optax.adam(config.learning_rate)
+    grad = jax.vmap(jax.grad(_energy), in_axes=(0, 0, 0, 0, None, None, None, None))
+
+    def step(carry, _):
+        x, state = carry
+        g = grad(x, mask, q_a, q_b, robot, center, z_min, config) * mask[..., None]
+        updates, state = tx.update(g, state, x)
+        return (optax.apply_updates(x, updates), state), None
+
+    (x, _), _ = jax.lax.scan(step, (inner, tx.init(inner)), None, length=config.n_steps)
+    return x
+
+
+def _runs(original: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of each maximal run of inserted waypoints (original False)."""
+    edges = np.diff(np.concatenate([[0], (~original).astype(np.int8), [0]]))
+    return [(int(s), int(e)) for s, e in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))]
+
+
+def look_at_bridges(
+    robot: Robot, q: np.ndarray, original: np.ndarray, center, table_height: float, max_step: float = 0.1,
+    config: BridgeConfig = BridgeConfig(),
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Reshape the bridges of `bridge_jumps`' output (q (K, n) [rad], original (K,) bool) so that
+    the camera keeps looking at `center` (3,) [m]; returns (q', original') like `bridge_jumps`, with
+    the waypoints of the input path unchanged and more bridge waypoints where the steps grew."""
+    q = np.asarray(q, np.float64)
+    original = np.asarray(original, bool)
+    if q.ndim != 2 or original.shape != (len(q),):
+        raise ValueError(f"q must be (K, n_dof) with original (K,), got {q.shape} and {original.shape}")
+    runs = [(s, e) for s, e in _runs(original) if s > 0 and e < len(q)]
+    if not runs:
+        return q, original
+    dtype = robot.lower.dtype
+    L = max(16, 1 << (max(e - s for s, e in runs) - 1).bit_length())
+    B = 1 << (len(runs) - 1).bit_length()
+    inner = np.zeros((B, L, q.shape[1]))
+    mask = np.zeros((B, L), bool)
+    q_a, q_b = np.zeros((B, q.shape[1])), np.zeros((B, q.shape[1]))
+    for b in range(B):
+        s, e = runs[min(b, len(runs) - 1)]
+        q_a[b], q_b[b] = q[s - 1], q[e]
+        inner[b] = q[e]
+        inner[b, : e - s] = q[s:e]
+        mask[b, : e - s] = b < len(runs)
+    out = np.asarray(_optimize(jnp.asarray(inner, dtype), jnp.asarray(mask, dtype), jnp.asarray(q_a, dtype),
+                               jnp.asarray(q_b, dtype), robot, jnp.asarray(center, dtype),
+                               jnp.asarray(table_height + config.min_height, dtype), config), np.float64)  # fmt: skip
+    pieces, flags, prev = [], [], 0
+    for b, (s, e) in enumerate(runs):
+        pieces.append(q[prev:s])
+        flags.append(original[prev:s])
+        seg, _ = bridge_jumps(np.concatenate([q[s - 1 : s], out[b, : e - s], q[e : e + 1]]), max_step)
+        pieces.append(seg[1:-1])
+        flags.append(np.zeros(len(seg) - 2, bool))
+        prev = e
+    pieces.append(q[prev:])
+    flags.append(original[prev:])
+    return np.concatenate(pieces), np.concatenate(flags)
+
+
+__all__ = ["BridgeConfig", "look_at_bridges"]
