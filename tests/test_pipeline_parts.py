@@ -153,3 +153,15 @@ def test_free_space_carving_drops_only_points_the_rays_passed():
     assert carving.add(frame) == 1
     np.testing.assert_array_equal(carving.free, [True, False, False, False, False, False])
     assert carving.add(frame) == 0 and carving.free.sum() == 1  # counted once
+
+
+def test_configs_name_the_bad_field():
+    from osvp_jax.path import BridgeConfig
+    from osvp_jax.pipeline import PipelineConfig
+
+    with pytest.raises(ValueError, match="reconstruction_radius"):
+        PipelineConfig(reconstruction_radius=0.0)
+    with pytest.raises(ValueError, match="look_weight"):
+        BridgeConfig(look_weight=-1.0)
+    with pytest.raises(ValueError, match="n_steps"):
+        BridgeConfig(n_steps=0)
