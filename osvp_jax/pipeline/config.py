@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from osvp_jax.losses import GrooveParams
 from osvp_jax.path import BridgeConfig, ConformConfig, InterpolationConfig, JointPathConfig
 from osvp_jax.planner import PlannerConfig, ViewSpaceConfig
 from osvp_jax.replan import EnergyConfig, ReplanConfig
@@ -38,6 +39,11 @@ class ExecutionConfig:
     max_step_growth: float = 3.0  # a window update is cut back if it makes a camera step this much longer
     update_fractions: tuple[float, ...] = (1.0, 0.5, 0.25, 0.125)  # tried in turn (backtracking); else dropped
     smoothness_scale: float = 1.0  # multiplies the paper's tension and curvature weights (3.0, 1.5)
+    # the orientation groove of Eq. (13): RelaxedIK's c = 0.1 pulls little near its minimum (the slope at
+    # e_orient = 0.01 is 1/9 of c = 0.03's), leaving e_orient ~ 0.009 (median); c = 0.03, seed 0, with the
+    # look-at bridges: bunny MOE 0.0120 -> 0.0040, drill 0.0170 -> 0.0078, armadillo 0.0282 -> 0.0204, at
+    # MDE 7.0 -> 9.3, 9.5 -> 13.6, 26.2 -> 31.5 mm
+    groove_orient: GrooveParams = GrooveParams(c=0.03)
     max_gradient_norm: float | None = 20.0  # clip |dE/dq| of a window step: at most eta * 20 rad per step
     capture_spacing: float = 0.06  # [m]
     capture_angle: float = 0.25  # [rad]

@@ -111,7 +111,7 @@ def execute_path(
     region = online_map.region
     params = ReplanParams(
         d_star=d_star, table_height=table_height, bound_center=np.asarray(region.center, np.float32),
-        bound_radius=float(np.linalg.norm(region.half_extent)),
+        bound_radius=float(np.linalg.norm(region.half_extent)), groove_orient=config.groove_orient,
         frozen=np.concatenate([np.zeros(n, bool) if frozen is None else np.asarray(frozen, bool),
                                np.ones(n_pad - n, bool)]),
     )  # fmt: skip
