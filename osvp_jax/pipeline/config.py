@@ -42,7 +42,7 @@ class ExecutionConfig:
     # the orientation groove of Eq. (13): RelaxedIK's c = 0.1 pulls little near its minimum (the slope at
     # e_orient = 0.01 is 1/9 of c = 0.03's), leaving e_orient ~ 0.009 (median); c = 0.03, seed 0, with the
     # look-at bridges: bunny MOE 0.0120 -> 0.0040, drill 0.0170 -> 0.0078, armadillo 0.0282 -> 0.0204, at
-    # MDE 7.0 -> 9.3, 9.5 -> 13.6, 26.2 -> 31.5 mm
+    # MDE 7.0 -> 9.3, 10.5 -> 13.6, 26.2 -> 31.5 mm
     groove_orient: GrooveParams = GrooveParams(c=0.03)
     max_gradient_norm: float | None = 20.0  # clip |dE/dq| of a window step: at most eta * 20 rad per step
     capture_spacing: float = 0.06  # [m]
