@@ -133,6 +133,10 @@ def prior_from_map(prior_map: SDFMap, voxel_size: float, mesh_voxel: float, evid
         n_face = mesh.face_normals[face]
         dot = np.einsum("ij,ij->i", nrm, n_face)
         nrm = np.where((dot < 0.3)[:, None], n_face, nrm)
+        # a degenerate marching-cubes face has a zero normal (trimesh), as has a voxel where grad phi
+        # vanishes: such points have no direction to be seen from (bunny and armadillo, seed 1, failed)
+        unit = np.linalg.norm(nrm, axis=1) > 0.5
+        pts, nrm = pts[unit], nrm[unit]
     if table_height is not None:
         keep = ~((pts[:, 2] < table_height + 0.02) & (nrm[:, 2] < -0.5))
         pts, nrm = pts[keep], nrm[keep]
