@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import skimage.measure
 import trimesh
+from scipy.spatial import cKDTree
 
 from osvp_jax.sdf import query
 
@@ -73,16 +74,16 @@ def observed_part(mesh: trimesh.Trimesh, points: np.ndarray, radius: float) -> t
     the region, the object's underside): the network's unconstrained guess there. Keeping only what
     lies near the measured surface is the reconstruction proper; an empty point set gives an empty mesh.
     """
-    from scipy.spatial import cKDTree
-
     if not radius > 0:
         raise ValueError(f"radius must be positive, got {radius}")
     points = np.asarray(points, np.float64).reshape(-1, 3)
-    if len(points) == 0 or len(mesh.faces) == 0:
+    keep = np.zeros(len(mesh.faces), bool)
+    if len(points) and len(keep):
+        dist, _ = cKDTree(points).query(mesh.triangles_center, distance_upper_bound=radius)
+        keep = np.isfinite(dist)
+    if not keep.any():
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int), process=False)
-    dist, _ = cKDTree(points).query(mesh.triangles_center, distance_upper_bound=radius)
-    part = mesh.submesh([np.nonzero(np.isfinite(dist))[0]], append=True)
-    return part if isinstance(part, trimesh.Trimesh) else trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), int))
+    return mesh.submesh([np.flatnonzero(keep)], append=True)
 
 
 @dataclasses.dataclass(frozen=True)
