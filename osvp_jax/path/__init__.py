@@ -9,7 +9,7 @@ from osvp_jax.path.bridge import BridgeConfig, look_at_bridges
 from osvp_jax.path.conform import ConformConfig, conform_to_standoff
 from osvp_jax.path.interpolate import InterpolationConfig, PosePath, densify, interpolate_batch, interpolate_pose
 from osvp_jax.path.interpolate import quaternions_wxyz
-from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, solve_joint_path
+from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, false_runs, solve_joint_path
 
 __all__ = [
     "BridgeConfig",
@@ -21,6 +21,7 @@ __all__ = [
     "bridge_jumps",
     "conform_to_standoff",
     "densify",
+    "false_runs",
     "interpolate_batch",
     "interpolate_pose",
     "look_at_bridges",

@@ -29,7 +29,7 @@ import numpy as np
 import optax
 
 from kinematics.model import Robot
-from osvp_jax.path.joint_path import bridge_jumps
+from osvp_jax.path.joint_path import bridge_jumps, false_runs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,12 +85,6 @@ def _optimize(inner, mask, q_a, q_b, robot: Robot, center, z_min, config: Bridge
     return x
 
 
-def _runs(original: np.ndarray) -> list[tuple[int, int]]:
-    """(start, stop) of each maximal run of inserted waypoints (original False)."""
-    edges = np.diff(np.concatenate([[0], (~original).astype(np.int8), [0]]))
-    return [(int(s), int(e)) for s, e in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))]
-
-
 def look_at_bridges(
     robot: Robot, q: np.ndarray, original: np.ndarray, center, table_height: float, max_step: float = 0.1,
     config: BridgeConfig = BridgeConfig(),
@@ -102,7 +96,7 @@ def look_at_bridges(
     original = np.asarray(original, bool)
     if q.ndim != 2 or original.shape != (len(q),):
         raise ValueError(f"q must be (K, n_dof) with original (K,), got {q.shape} and {original.shape}")
-    runs = [(s, e) for s, e in _runs(original) if s > 0 and e < len(q)]
+    runs = [(s, e) for s, e in false_runs(original) if s > 0 and e < len(q)]  # inserted waypoints
     if not runs:
         return q, original
     dtype = robot.lower.dtype

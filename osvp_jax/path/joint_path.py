@@ -185,6 +185,12 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
     return cq[r, pick], cpos[r, pick], crot[r, pick], cok[r, pick]
 
 
+def false_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each maximal run of False in a (K,) bool array, in order."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[1], np.asarray(mask, bool).astype(np.int8), [1]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
 def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Insert configurations interpolated linearly in joint space wherever consecutive waypoints of
     q (K, n) [rad] differ by more than max_step in some joint, so that the robot's motion through a
@@ -207,4 +213,4 @@ def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.n
     return np.concatenate(out), np.asarray(orig)
 
 
-__all__ = ["JointPath", "JointPathConfig", "bridge_jumps", "solve_joint_path"]
+__all__ = ["JointPath", "JointPathConfig", "bridge_jumps", "false_runs", "solve_joint_path"]

@@ -20,7 +20,7 @@ import trimesh
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
 from osvp_jax.path import JointPath, PosePath, bridge_jumps, conform_to_standoff, densify, look_at_bridges
-from osvp_jax.path import solve_joint_path
+from osvp_jax.path import false_runs, solve_joint_path
 from osvp_jax.pipeline.config import PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.frames import backproject
@@ -85,8 +85,7 @@ def freeze_short_runs(frozen: np.ndarray, min_run: int) -> np.ndarray:
     """frozen (N,) bool with every run of unfrozen waypoints shorter than min_run frozen as well: a
     few free waypoints between fixed ones would be pulled alone toward the surface and spike."""
     out = np.asarray(frozen, bool).copy()
-    edges = np.flatnonzero(np.diff(np.concatenate([[1], out.astype(int), [1]])))
-    for a, b in zip(edges[::2], edges[1::2]):  # [a, b) runs of False
+    for a, b in false_runs(out):
         if b - a < min_run:
             out[a:b] = True
     return out
