@@ -379,3 +379,28 @@ def test_look_at_bridges_keep_the_camera_on_the_centre(robot):
     assert T_opt[:, 2, 3].min() >= 0.05 - 0.01 and bool(robot.within_limits(q2).all())
     q3, orig3 = look_at_bridges(robot, q[:2], np.ones(2, bool), c, table_height=0.0)  # no bridge: unchanged
     np.testing.assert_array_equal(q3, q[:2])
+
+
+def test_look_at_bridges_look_at_the_nearest_surface_point(robot):
+    from osvp_jax.path import bridge_jumps, look_at_bridges
+
+    q_a = np.asarray(robot.home, np.float64)
+    T_a = np.asarray(robot.camera_pose(q_a), np.float64)
+    c = T_a[:3, 3] + 0.3 * T_a[:3, 2]
+    side = T_a[:3, 3] + 0.3 * T_a[:3, 2] + 0.12 * T_a[:3, 0]  # a surface 12 cm beside the centre, 22 deg off
+    surface = side + 0.005 * np.random.default_rng(0).standard_normal((50, 3))
+    q_b = q_a + np.array([0.9, 0.0, 0.0, 0.0, 1.0, 0.0, 1.2])
+    qb, orig = bridge_jumps(np.stack([q_a, q_a, q_b, q_b]), 0.1)
+    q2, orig2 = look_at_bridges(robot, qb, orig, c, table_height=0.0, max_step=0.1, surface_points=surface)
+    T = np.asarray(robot.camera_pose(q2[~orig2]), np.float64)
+    d = surface[None] - T[:, None, :3, 3]
+    nearest = d[np.arange(len(T)), np.argmin(np.linalg.norm(d, axis=-1), axis=1)]
+    e_surface = 1.0 - np.einsum("ij,ij->i", T[:, :3, 2], nearest / np.linalg.norm(nearest, axis=1, keepdims=True))
+    u = c - T[:, :3, 3]
+    e_center = 1.0 - np.einsum("ij,ij->i", T[:, :3, 2], u / np.linalg.norm(u, axis=1, keepdims=True))
+    # q_a looks at c: the bridge turns to the surface within two steps, and until q_b's forced turn it
+    # looks at the surface, not at c
+    half = len(T) // 2
+    assert e_surface[2:half].max() < 0.01 and e_center[2:half].mean() > 0.03
+    with pytest.raises(ValueError, match="surface_points"):
+        look_at_bridges(robot, qb, orig, c, 0.0, surface_points=np.zeros((0, 3)))

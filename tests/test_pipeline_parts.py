@@ -165,3 +165,22 @@ def test_configs_name_the_bad_field():
         BridgeConfig(look_weight=-1.0)
     with pytest.raises(ValueError, match="n_steps"):
         BridgeConfig(n_steps=0)
+    with pytest.raises(ValueError, match="bridge_target"):
+        PipelineConfig(bridge_target="nearest")
+    from osvp_jax.pipeline import ExecutionConfig
+
+    with pytest.raises(ValueError, match="extra_rounds"):
+        ExecutionConfig(extra_rounds=-1)
+    with pytest.raises(ValueError, match="max_joint_step"):
+        ExecutionConfig(max_joint_step=0.0)
+
+
+def test_a_window_update_may_not_make_a_joint_jump(robot):
+    from osvp_jax.pipeline.execute import _smooth_enough
+
+    q_old = np.asarray(robot.home, np.float64) + np.linspace(0.0, 0.2, 30)[:, None] * np.ones(7)  # 0.007 rad steps
+    q_new = q_old.copy()
+    q_new[12:, 6] += 0.3  # the last joint turns the camera about its axis: camera steps unchanged, a 0.3 rad jump
+    assert _smooth_enough(robot, q_old, q_old, 10, 10, 3.0, 0.1)  # no update: smooth
+    assert not _smooth_enough(robot, q_old, q_new, 10, 10, 3.0, 0.1)
+    assert _smooth_enough(robot, q_old, q_new, 10, 10, 3.0, 0.35)  # within the joint-step limit

@@ -11,11 +11,13 @@ table top, looking away from the object, and these few bridges gave 60-85% of th
     E = n sum_i ||q_i - q_{i-1}||^2                       smoothness (n inner waypoints; the
                                                             minimiser of this term alone is the
                                                             linear bridge)
-      + w_look sum_i (1 - z_c(q_i) . u_i)                 u_i: unit vector from the camera to c
+      + w_look sum_i (1 - z_c(q_i) . u_i)                 u_i: unit vector from the camera to its
+                                                            target: the nearest of the given surface
+                                                            points (the prior's), else the centre c
       + w_pen sum_i [relu(z_min - p_z)^2 + relu(r_min - ||p - c||)^2 + joint-limit margins^2]
 
-so the camera looks at the object's centre c while the arm reconfigures, stays above the table and
-off the object. Afterwards, steps larger than `max_step` are split again by linear interpolation.
+so the camera looks at the object (along the estimated surface normal, which is what Eq. 5 and the
+MOE measure, or at its centre) while the arm reconfigures, stays above the table and off the object. Afterwards, steps larger than `max_step` are split again by linear interpolation.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ class BridgeConfig:
     limit_margin: float = 0.05  # [rad] inside the joint limits
     learning_rate: float = 0.02  # [rad] Adam step size
     n_steps: int = 1000
+    n_targets: int = 1024  # surface points the look-at targets are drawn from (a static shape)
 
     def __post_init__(self):
         for name in ("look_weight", "penalty_weight", "min_height", "min_center_distance", "limit_margin"):
@@ -53,16 +56,18 @@ class BridgeConfig:
                              f"{self.learning_rate}, {self.n_steps}")  # fmt: skip
 
 
-def _energy(inner, mask, q_a, q_b, robot: Robot, center, z_min, config: BridgeConfig):
-    """E of one bridge: inner (L, n) padded with q_b where mask is False."""
+def _energy(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, config: BridgeConfig):
+    """E of one bridge: inner (L, n) padded with q_b where mask is False; targets (M, 3): each camera
+    looks at its nearest target (the choice itself is not differentiated)."""
     Q = jnp.concatenate([q_a[None], inner, q_b[None]])
     n = jnp.maximum(mask.sum(), 1)
     smooth = n * jnp.sum((Q[1:] - Q[:-1]) ** 2)
     T = robot.camera_pose(inner)
     p, z = T[:, :3, 3], T[:, :3, 2]
-    v = center - p
-    dist = jnp.linalg.norm(v, axis=-1)
-    look = 1.0 - jnp.sum(z * v, -1) / jnp.maximum(dist, 1e-6)
+    nearest = jnp.argmin(jnp.sum((p[:, None] - jax.lax.stop_gradient(targets)[None]) ** 2, -1), axis=1)
+    v = targets[nearest] - p
+    look = 1.0 - jnp.sum(z * v, -1) / jnp.maximum(jnp.linalg.norm(v, axis=-1), 1e-6)
+    dist = jnp.linalg.norm(center - p, axis=-1)
     m = config.limit_margin
     limits = jnp.sum(jax.nn.relu(robot.lower + m - inner) ** 2 + jax.nn.relu(inner - robot.upper + m) ** 2, -1)
     pen = jax.nn.relu(z_min - p[:, 2]) ** 2 + jax.nn.relu(config.min_center_distance - dist) ** 2 + limits
@@ -70,14 +75,14 @@ def _energy(inner, mask, q_a, q_b, robot: Robot, center, z_min, config: BridgeCo
 
 
 @functools.partial(jax.jit, static_argnames="config")
-def _optimize(inner, mask, q_a, q_b, robot: Robot, center, z_min, config: BridgeConfig):
+def _optimize(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, config: BridgeConfig):
     """All bridges (B, L, n) at once; padded entries stay at q_b (their gradient is masked)."""
     tx = optax.adam(config.learning_rate)
-    grad = jax.vmap(jax.grad(_energy), in_axes=(0, 0, 0, 0, None, None, None, None))
+    grad = jax.vmap(jax.grad(_energy), in_axes=(0, 0, 0, 0, None, None, None, None, None))
 
     def step(carry, _):
         x, state = carry
-        g = grad(x, mask, q_a, q_b, robot, center, z_min, config) * mask[..., None]
+        g = grad(x, mask, q_a, q_b, robot, center, targets, z_min, config) * mask[..., None]
         updates, state = tx.update(g, state, x)
         return (optax.apply_updates(x, updates), state), None
 
@@ -85,13 +90,23 @@ def _optimize(inner, mask, q_a, q_b, robot: Robot, center, z_min, config: Bridge
     return x
 
 
+def _targets(center, surface_points, n: int) -> np.ndarray:
+    """(n, 3) look-at targets: n of the surface points (evenly strided, repeated to fill), or the
+    centre n times."""
+    pts = np.asarray(center, np.float64).reshape(1, 3) if surface_points is None else np.asarray(surface_points, np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not len(pts) or not np.isfinite(pts).all():
+        raise ValueError(f"surface_points must be finite with shape (M, 3), M >= 1, got {pts.shape}")
+    return pts[np.linspace(0, len(pts) - 1, n).round().astype(int)] if len(pts) > n else pts[np.arange(n) % len(pts)]
+
+
 def look_at_bridges(
     robot: Robot, q: np.ndarray, original: np.ndarray, center, table_height: float, max_step: float = 0.1,
-    config: BridgeConfig = BridgeConfig(),
+    config: BridgeConfig = BridgeConfig(), surface_points=None,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Reshape the bridges of `bridge_jumps`' output (q (K, n) [rad], original (K,) bool) so that
-    the camera keeps looking at `center` (3,) [m]; returns (q', original') like `bridge_jumps`, with
-    the waypoints of the input path unchanged and more bridge waypoints where the steps grew."""
+    the camera keeps looking at the nearest of `surface_points` (M, 3) [m] (the prior's surface), or
+    at `center` (3,) [m] without them; returns (q', original') like `bridge_jumps`, with the
+    waypoints of the input path unchanged and more bridge waypoints where the steps grew."""
     q = np.asarray(q, np.float64)
     original = np.asarray(original, bool)
     if q.ndim != 2 or original.shape != (len(q),):
@@ -113,6 +128,7 @@ def look_at_bridges(
         mask[b, : e - s] = b < len(runs)
     out = np.asarray(_optimize(jnp.asarray(inner, dtype), jnp.asarray(mask, dtype), jnp.asarray(q_a, dtype),
                                jnp.asarray(q_b, dtype), robot, jnp.asarray(center, dtype),
+                               jnp.asarray(_targets(center, surface_points, config.n_targets), dtype),
                                jnp.asarray(table_height + config.min_height, dtype), config), np.float64)  # fmt: skip
     pieces, flags, prev = [], [], 0
     for b, (s, e) in enumerate(runs):

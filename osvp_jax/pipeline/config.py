@@ -38,6 +38,17 @@ class ExecutionConfig:
     learning_rate: float = 1e-3  # eta of Eq. (11)
     max_step_growth: float = 3.0  # a window update is cut back if it makes a camera step this much longer
     update_fractions: tuple[float, ...] = (1.0, 0.5, 0.25, 0.125)  # tried in turn (backtracking); else dropped
+    # [rad] nor may it make a joint step larger than this (or than the largest there before); measured
+    # with 0.1 (drill seed 1, dragon seed 0), MDE 4.9 -> 19.7 and 7.3 -> 23.3 mm: the guard cuts back
+    # the updates that pull a chunk back to d*, so None (off)
+    max_joint_step: float | None = None
+    # up to extra_rounds more rounds of iters_per_window steps while the chunk about to be executed is
+    # predicted more than retry_dist [m] off d* or retry_orient off the normal (0: the paper's one round).
+    # Large corrections (a prior 20 cm short of the true surface) need them: drill seed 1, dragon seed 0,
+    # MOE 0.0286 -> 0.0131, 0.0211 -> 0.0119, MDE 8.4 -> 4.1, 13.1 -> 7.5 mm
+    extra_rounds: int = 2
+    retry_dist: float = 0.02  # [m]
+    retry_orient: float = 0.05
     smoothness_scale: float = 1.0  # multiplies the paper's tension and curvature weights (3.0, 1.5)
     # the orientation groove of Eq. (13): RelaxedIK's c = 0.1 pulls little near its minimum (the slope at
     # e_orient = 0.01 is 1/9 of c = 0.03's), leaving e_orient ~ 0.009 (median); c = 0.03, seed 0, with the
@@ -56,6 +67,13 @@ class ExecutionConfig:
     def __post_init__(self):
         if not (self.update_fractions and all(0 < f <= 1 for f in self.update_fractions)):
             raise ValueError(f"ExecutionConfig.update_fractions must be fractions in (0, 1], got {self.update_fractions}")
+        if not (isinstance(self.extra_rounds, int) and self.extra_rounds >= 0):
+            raise ValueError(f"ExecutionConfig.extra_rounds must be an int >= 0, got {self.extra_rounds!r}")
+        if self.max_joint_step is not None and not self.max_joint_step > 0:
+            raise ValueError(f"ExecutionConfig.max_joint_step must be > 0 rad or None, got {self.max_joint_step!r}")
+        for name in ("retry_dist", "retry_orient"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"ExecutionConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +106,10 @@ class PipelineConfig:
     # the bridges reshaped so that the camera looks at the object's centre (path.look_at_bridges);
     # None: the linear joint-space bridges
     bridge: BridgeConfig | None = BridgeConfig()
+    # where the bridges look: "center" (plan.center) or "surface" (the nearest of the prior's surface
+    # points, the MOE's own target); with extra replanning rounds, drill seed 1 / dragon seed 0: MOE
+    # 0.0131 / 0.0119 at the centre, 0.0193 / 0.0115 at the surface (an uncertain prior misleads it)
+    bridge_target: str = "center"
     freeze_bridges: bool = False  # keep the bridges (and 2 waypoints around them) out of the replanning
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
 
@@ -101,6 +123,8 @@ class PipelineConfig:
             raise ValueError(
                 f"PipelineConfig.reconstruction_radius must be > 0 m or None, got {self.reconstruction_radius}"
             )
+        if self.bridge_target not in ("surface", "center"):
+            raise ValueError(f"PipelineConfig.bridge_target must be 'surface' or 'center', got {self.bridge_target!r}")
 
     def planner_config(self) -> PlannerConfig:
         """The planner config with the view space's standoff set to d*."""

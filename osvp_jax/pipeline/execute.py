@@ -70,12 +70,15 @@ def padded_length(n: int, window: int, stride: int) -> int:
     return -(-need // 256) * 256
 
 
-def _smooth_enough(robot, q_old, q_new, start: int, window: int, growth: float) -> bool:
+def _smooth_enough(robot, q_old, q_new, start: int, window: int, growth: float, joint_step: float | None) -> bool:
     """True if no camera step of the window (and into it from the waypoint before) after the update is
-    longer than `growth` x the longest step there before it (and 1 cm)."""
+    longer than `growth` x the longest step there before it (and 1 cm), and no joint step is larger
+    than `joint_step` [rad] (None: any) or the largest one there before it."""
     lo, hi = max(start - 1, 0), min(start + window + 1, len(q_old))
     step = lambda q: np.linalg.norm(np.diff(np.asarray(robot.camera_pose(q[lo:hi]))[:, :3, 3], axis=0), axis=1)  # noqa: E731
-    return bool(step(q_new).max() <= growth * max(step(q_old).max(), 0.01))
+    dq = lambda q: np.abs(np.diff(q[lo:hi], axis=0)).max()  # noqa: E731
+    jumps = joint_step is not None and dq(q_new) > max(joint_step, dq(q_old))
+    return bool(step(q_new).max() <= growth * max(step(q_old).max(), 0.01) and not jumps)
 
 
 def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -144,34 +147,43 @@ def execute_path(
     frames_i, frames_T, frames_t = [], [], []
     executed = [q_path[0]]
     poses = [T_exec[0]]
-    n_rejected = n_unsmooth = n_partial = n_skipped = 0
+    n_rejected = n_unsmooth = n_partial = n_skipped = n_extra = 0
     for k, start in enumerate(range(0, n, rc.stride)):
         if replan:
             t_r = time.perf_counter()
             sdf = current_sdf()
-            it = k * rc.iters_per_window
-            state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(it, jnp.int32),
-                                   start=jnp.asarray(start, jnp.int32))  # fmt: skip
-            try:
-                state = rp.run(state, sdf, robot, params, rc.iters_per_window)
-            except ValueError:
-                n_rejected += 1  # a non-finite step was not applied; the path keeps its last finite values
-                state = state._replace(n_rejected=state.n_rejected * 0)
-            q_new = np.asarray(state.q, np.float64)
-            q_new[:start] = q_work[:start]  # executed waypoints never move
-            # backtracking: the largest fraction of the window's update under which the camera does not
-            # jump (all or nothing would leave a rejected window off d*, and then every later window's
-            # pull back from it would jump too)
-            for fraction in config.update_fractions:
-                q_try = q_work + fraction * (q_new - q_work)
-                if _smooth_enough(robot, q_work, q_try, start, rc.window, config.max_step_growth):
-                    q_work = q_try
-                    n_partial += fraction < 1.0
-                    break
-            else:
-                n_unsmooth += 1  # even the smallest fraction would make the camera jump: keep the path
-            ed, eo = rp.errors(q_work, sdf, robot, d_star)
             stop = min(start + rc.stride, n)
+            for round_ in range(1 + config.extra_rounds):
+                it = k * rc.iters_per_window
+                state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(it, jnp.int32),
+                                       start=jnp.asarray(start, jnp.int32))  # fmt: skip
+                try:
+                    state = rp.run(state, sdf, robot, params, rc.iters_per_window)
+                except ValueError:
+                    n_rejected += 1  # a non-finite step was not applied; the path keeps its last finite values
+                    state = state._replace(n_rejected=state.n_rejected * 0)
+                q_new = np.asarray(state.q, np.float64)
+                q_new[:start] = q_work[:start]  # executed waypoints never move
+                # backtracking: the largest fraction of the window's update under which neither the camera
+                # nor a joint jumps (all or nothing would leave a rejected window off d*, and then every
+                # later window's pull back from it would jump too)
+                for fraction in config.update_fractions:
+                    q_try = q_work + fraction * (q_new - q_work)
+                    if _smooth_enough(robot, q_work, q_try, start, rc.window, config.max_step_growth,
+                                      config.max_joint_step):  # fmt: skip
+                        q_work = q_try
+                        n_partial += fraction < 1.0
+                        break
+                else:
+                    n_unsmooth += 1  # even the smallest fraction would make the camera jump: keep the path
+                    break
+                # another round while the chunk about to be executed is still far off (its waypoints are
+                # final once executed): large corrections take more than one round's steps
+                ed, eo = (np.asarray(x)[start:stop] for x in rp.errors(q_work, sdf, robot, d_star))
+                if not (np.abs(ed).max() > config.retry_dist or eo.max() > config.retry_orient):
+                    break
+                n_extra += round_ < config.extra_rounds
+            ed, eo = rp.errors(q_work, sdf, robot, d_star)
             e_dist[start:stop] = np.asarray(ed)[start:stop]
             e_orient[start:stop] = np.asarray(eo)[start:stop]
             timings["replan"] += time.perf_counter() - t_r
@@ -213,6 +225,8 @@ def execute_path(
         messages.append(f"{n_skipped} of {len(frames_i)} frames did not show the object and were skipped by M_c")
     if n_partial:
         messages.append(f"{n_partial} replanning windows were applied in part (backtracking): the whole update jumped")
+    if n_extra:
+        messages.append(f"{n_extra} extra replanning rounds where a chunk was still off d* or the normal")
     if n_unsmooth:
         messages.append(f"{n_unsmooth} replanning windows were not applied: the camera would have jumped")
     return Execution(

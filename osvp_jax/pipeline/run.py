@@ -166,8 +166,9 @@ def run_pipeline(
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
     if config.bridge is not None:
+        targets = prior.surface_points if config.bridge_target == "surface" else None
         q_initial, original = look_at_bridges(robot, q_initial, original, plan.center, pc.table_height,
-                                              config.max_joint_step, config.bridge)  # fmt: skip
+                                              config.max_joint_step, config.bridge, targets)  # fmt: skip
     # with freeze_bridges, the bridges and 2 waypoints on each side are not replanned (a reconfiguration
     # has no pose to fix); measured on the sphere, freezing them made MDE worse (30.9 vs 19.4 mm), so off
     frozen = None
