@@ -13,6 +13,7 @@ The world is read only through `capture(q, time) -> Frame`: a simulator or a rea
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import time
@@ -86,6 +87,43 @@ def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
+def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, stop: int, config: ExecutionConfig,
+                  d_star: float, counts: collections.Counter):  # fmt: skip
+    """Optimize the window at `start` before the chunk [start, stop) is executed: rounds of
+    `iters_per_window` steps, each applied in full or in part (backtracking), while the chunk is still
+    predicted off d* or the normal; returns (state, q_work). `counts` tallies what happened."""
+    rc = config.replan
+    for round_ in range(1 + config.extra_rounds):
+        state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(k * rc.iters_per_window,
+                               jnp.int32), start=jnp.asarray(start, jnp.int32))  # fmt: skip
+        try:
+            state = rp.run(state, sdf, robot, params, rc.iters_per_window)
+        except ValueError:
+            counts["rejected"] += 1  # a non-finite step was not applied; the path keeps its last finite values
+            state = state._replace(n_rejected=state.n_rejected * 0)
+        q_new = np.asarray(state.q, np.float64)
+        q_new[:start] = q_work[:start]  # executed waypoints never move
+        # backtracking: the largest fraction of the window's update under which neither the camera nor a
+        # joint jumps (all or nothing would leave a rejected window off d*, and then every later window's
+        # pull back from it would jump too)
+        for fraction in config.update_fractions:
+            q_try = q_work + fraction * (q_new - q_work)
+            if _smooth_enough(robot, q_work, q_try, start, rc.window, config.max_step_growth, config.max_joint_step):
+                q_work = q_try
+                counts["partial"] += fraction < 1.0
+                break
+        else:
+            counts["unsmooth"] += 1  # even the smallest fraction would make the camera jump: keep the path
+            break
+        # another round while the chunk about to be executed is still far off (its waypoints are final
+        # once executed): large corrections take more than one round's steps
+        ed, eo = (np.asarray(x)[start:stop] for x in rp.errors(q_work, sdf, robot, d_star))
+        if not (np.abs(ed).max() > config.retry_dist or eo.max() > config.retry_orient):
+            break
+        counts["extra"] += round_ < config.extra_rounds
+    return state, q_work
+
+
 def execute_path(
     q_path: np.ndarray,
     robot: Robot,
@@ -147,47 +185,17 @@ def execute_path(
     frames_i, frames_T, frames_t = [], [], []
     executed = [q_path[0]]
     poses = [T_exec[0]]
-    n_rejected = n_unsmooth = n_partial = n_skipped = n_extra = 0
+    counts = collections.Counter()
     for k, start in enumerate(range(0, n, rc.stride)):
+        stop = min(start + rc.stride, n)
         if replan:
             t_r = time.perf_counter()
             sdf = current_sdf()
-            stop = min(start + rc.stride, n)
-            for round_ in range(1 + config.extra_rounds):
-                it = k * rc.iters_per_window
-                state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(it, jnp.int32),
-                                       start=jnp.asarray(start, jnp.int32))  # fmt: skip
-                try:
-                    state = rp.run(state, sdf, robot, params, rc.iters_per_window)
-                except ValueError:
-                    n_rejected += 1  # a non-finite step was not applied; the path keeps its last finite values
-                    state = state._replace(n_rejected=state.n_rejected * 0)
-                q_new = np.asarray(state.q, np.float64)
-                q_new[:start] = q_work[:start]  # executed waypoints never move
-                # backtracking: the largest fraction of the window's update under which neither the camera
-                # nor a joint jumps (all or nothing would leave a rejected window off d*, and then every
-                # later window's pull back from it would jump too)
-                for fraction in config.update_fractions:
-                    q_try = q_work + fraction * (q_new - q_work)
-                    if _smooth_enough(robot, q_work, q_try, start, rc.window, config.max_step_growth,
-                                      config.max_joint_step):  # fmt: skip
-                        q_work = q_try
-                        n_partial += fraction < 1.0
-                        break
-                else:
-                    n_unsmooth += 1  # even the smallest fraction would make the camera jump: keep the path
-                    break
-                # another round while the chunk about to be executed is still far off (its waypoints are
-                # final once executed): large corrections take more than one round's steps
-                ed, eo = (np.asarray(x)[start:stop] for x in rp.errors(q_work, sdf, robot, d_star))
-                if not (np.abs(ed).max() > config.retry_dist or eo.max() > config.retry_orient):
-                    break
-                n_extra += round_ < config.extra_rounds
+            state, q_work = _replan_chunk(rp, state, q_work, sdf, robot, params, k, start, stop, config, d_star, counts)
             ed, eo = rp.errors(q_work, sdf, robot, d_star)
             e_dist[start:stop] = np.asarray(ed)[start:stop]
             e_orient[start:stop] = np.asarray(eo)[start:stop]
             timings["replan"] += time.perf_counter() - t_r
-        stop = min(start + rc.stride, n)
         chunk = q_work[start:stop]
         T_chunk = np.asarray(robot.camera_pose(chunk), np.float64)
         for i, (q_i, T_i) in zip(range(start, stop), zip(chunk, T_chunk)):
@@ -211,7 +219,7 @@ def execute_path(
                 if info.used:
                     observed.add(frame)
                 else:
-                    n_skipped += 1
+                    counts["skipped"] += 1
                 timings["map_update"] += time.perf_counter() - t_m
                 frames_i.append(i)
                 frames_T.append(np.asarray(frame.T_world_cam, np.float64))
@@ -219,16 +227,16 @@ def execute_path(
                 last_T = T_i
         if progress is not None:
             progress(stop, n)
-    if n_rejected:
-        messages.append(f"{n_rejected} replanning windows had a non-finite step (not applied)")
-    if n_skipped:
-        messages.append(f"{n_skipped} of {len(frames_i)} frames did not show the object and were skipped by M_c")
-    if n_partial:
-        messages.append(f"{n_partial} replanning windows were applied in part (backtracking): the whole update jumped")
-    if n_extra:
-        messages.append(f"{n_extra} extra replanning rounds where a chunk was still off d* or the normal")
-    if n_unsmooth:
-        messages.append(f"{n_unsmooth} replanning windows were not applied: the camera would have jumped")
+    if counts["rejected"]:
+        messages.append(f"{counts['rejected']} replanning windows had a non-finite step (not applied)")
+    if counts["skipped"]:
+        messages.append(f"{counts['skipped']} of {len(frames_i)} frames did not show the object and were skipped by M_c")
+    if counts["partial"]:
+        messages.append(f"{counts['partial']} replanning windows were applied in part (backtracking): the whole update jumped")
+    if counts["extra"]:
+        messages.append(f"{counts['extra']} extra replanning rounds where a chunk was still off d* or the normal")
+    if counts["unsmooth"]:
+        messages.append(f"{counts['unsmooth']} replanning windows were not applied: the camera would have jumped")
     return Execution(
         q=np.asarray(executed), T_world_cam=np.asarray(poses), q_initial=q_path,
         frame_index=np.asarray(frames_i, int), frame_T_world_cam=np.asarray(frames_T).reshape(-1, 4, 4),
