@@ -41,6 +41,18 @@ def test_region_contains_the_object_seen_from_the_side(box_scene):
     assert np.all(np.asarray(region.half_extent) < 0.2)
 
 
+def test_an_object_seen_end_on_keeps_its_mirrored_region_but_a_wall_is_an_error():
+    cam = np.eye(4)
+    cam[:3, 3] = [0.0, -0.5, 0.1]
+    t = np.linspace(0.0, 0.2, 50)  # a 20 cm rod pointing at the camera, 5 cm above the table
+    rod = np.stack([0.01 * np.sin(30 * t), -0.1 + t, 0.05 + 0.0 * t], axis=1)
+    region = object_region(rod, cam, PerceptionConfig())  # the mirror makes its box 0.4 + 2 x 0.04 m deep
+    assert 2 * region.half_extent[1] == pytest.approx(0.4 + 2 * 0.04, abs=1e-6)
+    wall = np.concatenate([rod, rod + [0.0, 0.3, 0.0]])  # visible points spanning 0.5 m
+    with pytest.raises(PerceptionError, match="visible points span"):
+        object_region(wall, cam, PerceptionConfig())
+
+
 def test_no_object_is_an_error(box_scene):
     T = world.look_at([0.2, 0.6, 0.3], [0.2, 1.2, 0.0])  # looking at the empty table
     frame, _ = world.render_with_mask(box_scene, T, Intrinsics.realsense_d435(64, 48))
