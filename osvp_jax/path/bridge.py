@@ -16,8 +16,9 @@ table top, looking away from the object, and these few bridges gave 60-85% of th
                                                             points (the prior's), else the centre c
       + w_pen sum_i [relu(z_min - p_z)^2 + relu(r_min - ||p - c||)^2 + joint-limit margins^2]
 
-so the camera looks at the object (along the estimated surface normal, which is what Eq. 5 and the
-MOE measure, or at its centre) while the arm reconfigures, stays above the table and off the object. Afterwards, steps larger than `max_step` are split again by linear interpolation.
+so the camera looks at the object (at its centre, or along the estimated surface normal, which is
+what Eq. 5 and the MOE measure) while the arm reconfigures, stays above the table and off the
+object. Afterwards, steps larger than `max_step` are split again by linear interpolation.
 """
 
 from __future__ import annotations
@@ -91,12 +92,15 @@ def _optimize(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, confi
 
 
 def _targets(center, surface_points, n: int) -> np.ndarray:
-    """(n, 3) look-at targets: n of the surface points (evenly strided, repeated to fill), or the
-    centre n times."""
-    pts = np.asarray(center, np.float64).reshape(1, 3) if surface_points is None else np.asarray(surface_points, np.float64)
+    """Look-at targets: (n, 3), n of the surface points (evenly strided, or repeated to fill), or the
+    centre alone (1, 3). Two static shapes, so at most two compilations."""
+    if surface_points is None:
+        return np.asarray(center, np.float64).reshape(1, 3)
+    pts = np.asarray(surface_points, np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or not len(pts) or not np.isfinite(pts).all():
         raise ValueError(f"surface_points must be finite with shape (M, 3), M >= 1, got {pts.shape}")
-    return pts[np.linspace(0, len(pts) - 1, n).round().astype(int)] if len(pts) > n else pts[np.arange(n) % len(pts)]
+    index = np.linspace(0, len(pts) - 1, n).round().astype(int) if len(pts) > n else np.arange(n) % len(pts)
+    return pts[index]
 
 
 def look_at_bridges(
