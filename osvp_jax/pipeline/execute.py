@@ -91,8 +91,10 @@ def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, sto
                   d_star: float, counts: collections.Counter):  # fmt: skip
     """Optimize the window at `start` before the chunk [start, stop) is executed: rounds of
     `iters_per_window` steps, each applied in full or in part (backtracking), while the chunk is still
-    predicted off d* or the normal; returns (state, q_work). `counts` tallies what happened."""
+    predicted off d* or the normal; returns (state, q_work, (e_dist, e_orient)), the last two the
+    predicted errors along the whole path after the update. `counts` tallies what happened."""
     rc = config.replan
+    errors = None
     for round_ in range(1 + config.extra_rounds):
         state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(k * rc.iters_per_window,
                                jnp.int32), start=jnp.asarray(start, jnp.int32))  # fmt: skip
@@ -117,11 +119,14 @@ def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, sto
             break
         # another round while the chunk about to be executed is still far off (its waypoints are final
         # once executed): large corrections take more than one round's steps
-        ed, eo = (np.asarray(x)[start:stop] for x in rp.errors(q_work, sdf, robot, d_star))
+        errors = tuple(np.asarray(x) for x in rp.errors(q_work, sdf, robot, d_star))
+        ed, eo = (x[start:stop] for x in errors)
         if not (np.abs(ed).max() > config.retry_dist or eo.max() > config.retry_orient):
             break
         counts["extra"] += round_ < config.extra_rounds
-    return state, q_work
+    if errors is None:  # the first round was not applied: q_work is unchanged
+        errors = tuple(np.asarray(x) for x in rp.errors(q_work, sdf, robot, d_star))
+    return state, q_work, errors
 
 
 def execute_path(
@@ -191,10 +196,10 @@ def execute_path(
         if replan:
             t_r = time.perf_counter()
             sdf = current_sdf()
-            state, q_work = _replan_chunk(rp, state, q_work, sdf, robot, params, k, start, stop, config, d_star, counts)
-            ed, eo = rp.errors(q_work, sdf, robot, d_star)
-            e_dist[start:stop] = np.asarray(ed)[start:stop]
-            e_orient[start:stop] = np.asarray(eo)[start:stop]
+            state, q_work, (ed, eo) = _replan_chunk(rp, state, q_work, sdf, robot, params, k, start, stop, config,
+                                                    d_star, counts)  # fmt: skip
+            e_dist[start:stop] = ed[start:stop]
+            e_orient[start:stop] = eo[start:stop]
             timings["replan"] += time.perf_counter() - t_r
         chunk = q_work[start:stop]
         T_chunk = np.asarray(robot.camera_pose(chunk), np.float64)
