@@ -188,11 +188,125 @@ def test_configs_name_the_bad_field():
 
 
 def test_a_window_update_may_not_make_a_joint_jump(robot):
+    from osvp_jax.pipeline import ExecutionConfig
     from osvp_jax.pipeline.execute import _smooth_enough
 
     q_old = np.asarray(robot.home, np.float64) + np.linspace(0.0, 0.2, 30)[:, None] * np.ones(7)  # 0.007 rad steps
     q_new = q_old.copy()
     q_new[12:, 6] += 0.3  # the last joint turns the camera about its axis: camera steps unchanged, a 0.3 rad jump
-    assert _smooth_enough(robot, q_old, q_old, 10, 10, 3.0, 0.1)  # no update: smooth
-    assert not _smooth_enough(robot, q_old, q_new, 10, 10, 3.0, 0.1)
-    assert _smooth_enough(robot, q_old, q_new, 10, 10, 3.0, 0.35)  # within the joint-step limit
+    assert _smooth_enough(robot, q_old, q_old, 10, 10, ExecutionConfig(max_joint_step=0.1))  # no update: smooth
+    assert not _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_joint_step=0.1))
+    assert _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_joint_step=0.35))  # within the limit
+
+
+def _camera_steps(robot, q):
+    return np.linalg.norm(np.diff(np.asarray(robot.camera_pose(q))[:, :3, 3], axis=0), axis=1)
+
+
+def test_a_window_update_may_not_ratchet_a_camera_step_past_the_bound(robot):
+    from osvp_jax.pipeline import ExecutionConfig
+    from osvp_jax.pipeline.execute import _smooth_enough
+
+    q_old = np.asarray(robot.home, np.float64) + np.linspace(0.0, 1.2, 30)[:, None] * np.eye(7)[0]  # base turns
+    q_new = q_old.copy()
+    q_new[12:, 0] += 0.05  # the rest of the path swings on: one longer step into waypoint 12
+    s_old, s_new = _camera_steps(robot, q_old), _camera_steps(robot, q_new)
+    assert 0.012 < s_old.max() < 0.02 and 0.03 < s_new.max() < 3.0 * s_old.max()  # the case: growth allows it
+    assert _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_camera_step=None))
+    assert not _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_camera_step=0.03))
+    assert _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_camera_step=s_new.max() + 1e-4))
+    # a step already that long may stay (the update moves other waypoints only)
+    q_later = q_new.copy()
+    q_later[20:, 1] += 0.002
+    assert _smooth_enough(robot, q_new, q_later, 10, 10, ExecutionConfig(max_camera_step=0.03))
+
+
+def test_a_large_window_update_is_ramped_in_and_out_under_the_step_bound(robot):
+    from osvp_jax.pipeline import ExecutionConfig
+    from osvp_jax.pipeline.execute import _ramped_update, _smooth_enough
+
+    config = ExecutionConfig(max_camera_step=0.03)
+    q_old = np.asarray(robot.home, np.float64) + np.linspace(0.0, 0.6, 40)[:, None] * np.eye(7)[0]
+    q_new = q_old.copy()
+    q_new[10:30, 1] += 0.3  # the whole window [10, 30) leans forward: ~15 cm steps in and out of it
+    assert _camera_steps(robot, q_new).max() > 0.1 and not _smooth_enough(robot, q_old, q_new, 10, 20, config)
+    q_ramp = _ramped_update(robot, q_old, q_new, 10, 20, config)
+    assert q_ramp is not None and _smooth_enough(robot, q_old, q_ramp, 10, 20, config)
+    assert _camera_steps(robot, q_ramp).max() <= 0.03 + 1e-6
+    np.testing.assert_array_equal(q_ramp[:10], q_old[:10])  # outside the window nothing moves
+    np.testing.assert_array_equal(q_ramp[30:], q_old[30:])
+    fraction = (q_ramp[10:30, 1] - q_old[10:30, 1]) / 0.3
+    assert np.all(np.diff(fraction[:10]) >= -1e-12) and np.all(np.diff(fraction[10:]) <= 1e-12)  # in, then out
+    assert fraction.max() == pytest.approx(1.0)  # the middle of the window takes the whole update
+    assert fraction[0] < 0.25 and fraction[-1] < 0.25
+    assert _ramped_update(robot, q_old, q_new, 10, 20, ExecutionConfig(max_camera_step=None)) is None
+
+
+def test_joint_line_passes_through_the_joint_space_line_in_short_steps():
+    from osvp_jax.pipeline.execute import joint_line
+
+    a, b = np.zeros(7), np.array([0.3, -0.12, 0.0, 0.05, 0.0, 0.0, 0.21])
+    line = joint_line(a, b, 0.05)
+    assert line.shape == (6, 7)  # ceil(0.3 / 0.05)
+    np.testing.assert_allclose(line[-1], b)
+    steps = np.abs(np.diff(np.concatenate([a[None], line]), axis=0))
+    assert steps.max() <= 0.05 + 1e-12
+    moving = b != a
+    fractions = (line[:, moving] - a[moving]) / (b - a)[moving]  # on the line: one fraction per pose
+    np.testing.assert_allclose(fractions, np.repeat(np.arange(1, 7)[:, None] / 6, moving.sum(), axis=1), atol=1e-12)
+    np.testing.assert_array_equal(line[:, ~moving], np.broadcast_to(a[~moving], (6, (~moving).sum())))
+    assert joint_line(a, a + 0.01, 0.05).shape == (1, 7) and joint_line(a, b, None).shape == (1, 7)
+
+
+class _NoMap:
+    """The online map's interface for execute_path without replanning: every frame is skipped."""
+
+    def __init__(self, center):
+        from osvp_jax.sdf import Region
+
+        self.region = Region(np.asarray(center, np.float64), np.full(3, 0.1))
+        self.frames = 0
+
+    def update(self, frame):
+        from osvp_jax.sdf.maps import UpdateInfo
+
+        self.frames += 1
+        return UpdateInfo._make([False] + [None] * (len(UpdateInfo._fields) - 1))
+
+
+def test_execution_moves_through_a_long_step_and_measures_it(robot):
+    from osvp_jax.pipeline import ExecutionConfig
+    from osvp_jax.pipeline.execute import execute_path
+
+    q = np.asarray(robot.home, np.float64) + np.linspace(0.0, 0.1, 12)[:, None] * np.eye(7)[0]
+    q[7:, 0] += 0.4  # a 0.41 rad step of the base between waypoints 6 and 7: the camera swings ~20 cm
+    poses_seen = []
+
+    def capture(q_i, time):
+        T = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
+        poses_seen.append(T)
+        return Frame(np.zeros((2, 2), np.float32), Intrinsics(1.0, 1.0, 1.0, 1.0, 2, 2), T, time)
+
+    region_map = _NoMap(np.asarray(robot.camera_pose(q[0]))[:3, 3])
+    observed = ObservedPoints(region_map.region, PerceptionConfig())
+    run = lambda step, spacing=None: execute_path(q, robot, capture, region_map, observed,  # noqa: E731
+                                                  (np.zeros((4, 3)), np.tile([0.0, 0.0, 1.0], (4, 1))),
+                                                  ExecutionConfig(interpolation_step=step, pose_spacing=spacing),
+                                                  d_star=0.25, replan=False)  # fmt: skip
+    ex = run(0.05)
+    assert len(ex.q) == 12 + 9 - 1  # the long step in ceil(0.409 / 0.05) = 9 steps, the other ten as they are
+    assert np.abs(np.diff(ex.q, axis=0)).max() <= 0.05 + 1e-9
+    # at a pose spacing of 1 cm the swing (~20 cm of camera travel) is cut into ~1 cm pieces instead
+    even = run(0.05, 0.01)
+    steps = np.linalg.norm(np.diff(even.T_world_cam[:, :3, 3], axis=0), axis=1)
+    swing = np.linalg.norm(np.diff(ex.T_world_cam[6:16, :3, 3], axis=0), axis=1).sum()
+    assert 0.15 < swing < 0.3 and len(even.q) == 11 + int(np.ceil(swing / 0.01))
+    assert steps.max() <= 0.0105 and np.abs(np.diff(even.q, axis=0)).max() <= 0.05
+    for wp in q:  # every waypoint is executed, in order
+        assert np.min(np.abs(ex.q - wp).max(1)) < 1e-12
+    np.testing.assert_allclose(ex.T_world_cam, np.asarray(robot.camera_pose(ex.q)), atol=1e-5)
+    # frames every capture_spacing along the swing (it is ~20 cm: at least two there), the last at the end
+    assert ex.n_frames >= 3 and np.allclose(ex.frame_T_world_cam[-1], ex.T_world_cam[-1], atol=1e-5)
+    assert set(ex.frame_index) <= set(range(1, 12))
+    waypoints_only = run(None)
+    assert len(waypoints_only.q) == 12 and waypoints_only.n_frames < ex.n_frames

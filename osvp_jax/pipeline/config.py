@@ -37,6 +37,15 @@ class ExecutionConfig:
     )
     learning_rate: float = 1e-3  # eta of Eq. (11)
     max_step_growth: float = 3.0  # a window update is cut back if it makes a camera step this much longer
+    # [m] ... or longer than this (and than that step was before it); an update that would be is first
+    # ramped in from the executed waypoint and out to the next unoptimized one (per waypoint, in
+    # sixteenths), else scaled down by update_fractions. Without the bound the growth rule ratchets
+    # (1 -> 3 -> 9 cm over successive windows): in session 6's table (seeds 0-3), 28 of ours' 44
+    # executed paths had steps of 10-46 cm, which the robot makes as joint-space swings off d* and
+    # the normal (armadillo seed 0: one of them put the hand 2.5 cm into the object). 0.03 smoothed
+    # more and cost more MDE on the 4 hardest trials (mean 16.3 -> 22.6 mm; 0.05: 18.6). None: the
+    # growth rule only
+    max_camera_step: float | None = 0.05
     update_fractions: tuple[float, ...] = (1.0, 0.5, 0.25, 0.125)  # tried in turn (backtracking); else dropped
     # [rad] nor may it make a joint step larger than this (or than the largest there before); measured
     # with 0.1 (drill seed 1, dragon seed 0), MDE 4.9 -> 19.7 and 7.3 -> 23.3 mm: the guard cuts back
@@ -63,6 +72,16 @@ class ExecutionConfig:
     surface_size: int = 8192  # points of the surface estimate the replanner's SDF is built from (static)
     surface_tau: float = 0.004  # [m] softness of its nearest distance
     speed: float = 0.1  # [m/s] camera speed along the path (frame time stamps only)
+    # [rad] the robot moves from waypoint to waypoint along the joint-space line; where a step is longer
+    # than this in some joint, the poses it passes through (this far apart) are executed poses too:
+    # frames may be captured there and the metrics see them. None: waypoints only (a long step's
+    # camera swing is then neither observed nor measured: session 6's table, re-measured through the
+    # swings, ours: MDE 5.5 -> 7.5 mm, MOE 0.0096 -> 0.0136; the baselines' paths barely change)
+    interpolation_step: float | None = 0.05
+    # [m] ... and where the camera travels more than 1.5x this between two waypoints, that step is cut
+    # into pieces of about this length (the path's waypoint spacing), so that the metrics, which
+    # average over executed poses, weigh a swing by its length like the rest of the path
+    pose_spacing: float | None = 0.01
 
     def __post_init__(self):
         if not (self.update_fractions and all(0 < f <= 1 for f in self.update_fractions)):
@@ -71,6 +90,10 @@ class ExecutionConfig:
             raise ValueError(f"ExecutionConfig.extra_rounds must be an int >= 0, got {self.extra_rounds!r}")
         if self.max_joint_step is not None and not self.max_joint_step > 0:
             raise ValueError(f"ExecutionConfig.max_joint_step must be > 0 rad or None, got {self.max_joint_step!r}")
+        for name in ("max_camera_step", "interpolation_step", "pose_spacing"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"ExecutionConfig.{name} must be > 0 or None, got {v!r}")
         for name in ("retry_dist", "retry_orient"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ExecutionConfig.{name} must be > 0, got {getattr(self, name)!r}")

@@ -4,8 +4,11 @@ The camera moves along the joint path chunk by chunk (`replan.stride` waypoints)
 executed, the window of `replan.window` waypoints that starts at it is optimized for
 `replan.iters_per_window` steps against the current SDF (the blend of M_c and M_p of
 `osvp_jax.pipeline.blend`); executed waypoints lie before the window and stay fixed, so the path
-stays continuous. While a chunk is executed, frames are captured (every `capture_spacing` metres or
-`capture_angle` radians) and update M_c and the observed points. `replan=False` runs the same loop
+stays continuous, and an update may not make a camera step longer than `max_camera_step`. The robot
+moves from waypoint to waypoint along the joint-space line; the poses it passes through on a long
+step are executed poses too (`interpolation_step`, `pose_spacing`). While a chunk is executed,
+frames are captured (every `capture_spacing` metres or `capture_angle` radians) and update M_c and
+the observed points. `replan=False` runs the same loop
 without optimizing (the baselines).
 
 The world is read only through `capture(q, time) -> Frame`: a simulator or a real camera.
@@ -36,10 +39,12 @@ Capture = Callable[[np.ndarray, float], Frame]
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Execution:
-    """What was executed: q (M, 7) [rad] and T_world_cam (M, 4, 4) per waypoint; the path as planned
-    before any optimization q_initial (N, 7); the frames' waypoint indices, poses and times; the
-    errors the planner's own SDF predicted per executed waypoint (e_dist [m], e_orient) at the last
-    replanning before it; timings [s] and messages."""
+    """What was executed: q (M, 7) [rad] and T_world_cam (M, 4, 4) per executed pose (the N waypoints
+    and, where a step between two is long, the poses passed through on the joint-space line, see
+    ExecutionConfig.interpolation_step); the path as planned before any optimization q_initial (N, 7);
+    the frames' waypoint indices (the waypoint being moved to), poses and times; the errors the
+    planner's own SDF predicted per waypoint (N,) (e_dist [m], e_orient) at the last replanning before
+    it; timings [s] and messages."""
 
     q: np.ndarray
     T_world_cam: np.ndarray
@@ -71,15 +76,102 @@ def padded_length(n: int, window: int, stride: int) -> int:
     return -(-need // 256) * 256
 
 
-def _smooth_enough(robot, q_old, q_new, start: int, window: int, growth: float, joint_step: float | None) -> bool:
+def _smooth_enough(robot, q_old, q_new, start: int, window: int, config: ExecutionConfig) -> bool:
     """True if no camera step of the window (and into it from the waypoint before) after the update is
-    longer than `growth` x the longest step there before it (and 1 cm), and no joint step is larger
-    than `joint_step` [rad] (None: any) or the largest one there before it."""
+    longer than `max_step_growth` x the longest step there before it (and 1 cm), nor longer than both
+    `max_camera_step` and its own length before; and no joint step is larger than `max_joint_step`
+    [rad] (None: any) or the largest one there before it."""
     lo, hi = max(start - 1, 0), min(start + window + 1, len(q_old))
     step = lambda q: np.linalg.norm(np.diff(np.asarray(robot.camera_pose(q[lo:hi]))[:, :3, 3], axis=0), axis=1)  # noqa: E731
     dq = lambda q: np.abs(np.diff(q[lo:hi], axis=0)).max()  # noqa: E731
-    jumps = joint_step is not None and dq(q_new) > max(joint_step, dq(q_old))
-    return bool(step(q_new).max() <= growth * max(step(q_old).max(), 0.01) and not jumps)
+    s_old, s_new = step(q_old), step(q_new)
+    ok = s_new.max() <= config.max_step_growth * max(s_old.max(), 0.01)
+    if config.max_camera_step is not None:
+        ok &= bool(np.all(s_new <= np.maximum(config.max_camera_step, s_old) + 1e-9))
+    if config.max_joint_step is not None:
+        ok &= dq(q_new) <= max(config.max_joint_step, dq(q_old))
+    return bool(ok)
+
+
+RAMP_LEVELS = 17
+
+
+def _ramped_update(robot, q_old, q_new, start: int, window: int, config: ExecutionConfig) -> np.ndarray | None:
+    """The window's update applied per waypoint in part, ramping in from the fixed waypoint before the
+    window and out to the one after it, so that no camera step is longer than both `max_camera_step`
+    and its own length before: a correction too large for one step is spread over the waypoints next
+    to the ends (the transition the robot would make anyway) instead of being scaled down everywhere.
+    Each waypoint takes the largest fraction k / 16 that the steps from its neighbours allow, greedily
+    from both ends; None if the result is still not smooth enough (or no cap is set)."""
+    if config.max_camera_step is None:
+        return None
+    lo, hi = max(start - 1, 0), min(start + window + 1, len(q_old))
+    fractions = np.linspace(1.0, 0.0, RAMP_LEVELS)  # sixteenths: a ramp climbs a large update in small steps
+    delta = q_new[lo:hi] - q_old[lo:hi]
+    cand = q_old[lo:hi][None] + fractions[:, None, None] * delta[None]  # (F, m, 7)
+    F, m = cand.shape[:2]
+    p = _camera_poses(robot, cand.reshape(F * m, -1))[:, :3, 3].reshape(F, m, 3)
+    p_old = p[-1]  # fraction 0: the path before the update
+    s_old = np.linalg.norm(np.diff(p_old, axis=0), axis=1)
+    limit = np.maximum(config.max_camera_step, s_old)  # limit[j]: the step from waypoint j to j + 1
+    moves = np.abs(delta).max(1) > 0
+    pick = np.where(moves, 0, F - 1)  # index into fractions, per waypoint; only ever lowered
+    for _ in range(4):  # forward from the start, backward from the end, until no step is too long
+        before = pick.copy()
+        for order in (range(1, m), range(m - 2, -1, -1)):
+            for j in order:
+                i = j - 1 if order.step == 1 else j + 1
+                if not moves[j]:
+                    continue
+                ok = np.linalg.norm(p[:, j] - p[pick[i], i], axis=1) <= limit[min(i, j)] + 1e-9
+                ok &= np.arange(F) >= pick[j]
+                pick[j] = int(np.argmax(ok)) if ok.any() else F - 1
+        if np.array_equal(pick, before):
+            break
+    q_try = q_old.copy()
+    q_try[lo:hi] = cand[pick, np.arange(m)]
+    return q_try if _smooth_enough(robot, q_old, q_try, start, window, config) else None
+
+
+def joint_line(q_from: np.ndarray, q_to: np.ndarray, max_step: float | None) -> np.ndarray:
+    """The configurations the robot passes through from q_from to q_to (7,) along the joint-space line,
+    at most max_step [rad] apart in every joint, q_to included and q_from not: (k, 7), k >= 1."""
+    k = 1 if max_step is None else max(1, int(np.ceil(np.abs(q_to - q_from).max() / max_step - 1e-9)))
+    s = np.arange(1, k + 1)[:, None] / k
+    return q_from + s * (q_to - q_from)
+
+
+def _poses_through(robot, q_work: np.ndarray, start: int, stop: int, config: ExecutionConfig):
+    """The chunk [start, stop) as the robot moves through it: to each waypoint along the joint-space
+    line from the one before (waypoint 0 is where the camera already is), in steps of at most
+    `interpolation_step` in every joint and, where the camera travels further than 1.5
+    `pose_spacing` on the way, in as many equal joint steps as that travel needs at `pose_spacing`,
+    so the executed poses lie about as densely along a long swing as along the path. Returns
+    ([(waypoint index, q)], T_world_cam (k, 4, 4))."""
+    idx = range(max(start, 1), stop)
+    lines = [joint_line(q_work[i - 1], q_work[i], config.interpolation_step) for i in idx]
+    if not lines:
+        return [], np.zeros((0, 4, 4))
+    if config.interpolation_step is not None and config.pose_spacing is not None:
+        T = _camera_poses(robot, np.concatenate([q_work[idx[0] - 1 : idx[0]], *lines]))
+        p, n = T[:, :3, 3], np.cumsum([0] + [len(line) for line in lines])
+        for k, i in enumerate(idx):
+            travel = np.linalg.norm(np.diff(p[n[k] : n[k + 1] + 1], axis=0), axis=1).sum()
+            if travel > 1.5 * config.pose_spacing:
+                n_steps = max(int(np.ceil(travel / config.pose_spacing)), len(lines[k]))
+                lines[k] = joint_line(q_work[i - 1], q_work[i], np.abs(q_work[i] - q_work[i - 1]).max() / n_steps)
+    steps = [(i, q_i) for i, line in zip(idx, lines) for q_i in line]
+    return steps, _camera_poses(robot, np.asarray([q for _, q in steps]))
+
+
+def _camera_poses(robot, q: np.ndarray) -> np.ndarray:
+    """Camera poses (k, 4, 4) of q (k, 7), evaluated in batches padded to a multiple of 32 so that the
+    varying number of poses per chunk reuses a few compilations."""
+    k = len(q)
+    if k == 0:
+        return np.zeros((0, 4, 4))
+    q_pad = np.concatenate([q, np.repeat(q[-1:], -k % 32, axis=0)])
+    return np.asarray(robot.camera_pose(q_pad), np.float64)[:k]
 
 
 def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
@@ -105,18 +197,25 @@ def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, sto
             state = state._replace(n_rejected=state.n_rejected * 0)
         q_new = np.asarray(state.q, np.float64)
         q_new[:start] = q_work[:start]  # executed waypoints never move
-        # backtracking: the largest fraction of the window's update under which neither the camera nor a
-        # joint jumps (all or nothing would leave a rejected window off d*, and then every later window's
-        # pull back from it would jump too)
-        for fraction in config.update_fractions:
-            q_try = q_work + fraction * (q_new - q_work)
-            if _smooth_enough(robot, q_work, q_try, start, rc.window, config.max_step_growth, config.max_joint_step):
-                q_work = q_try
-                counts["partial"] += fraction < 1.0
-                break
+        # the whole update if no camera step or joint jumps; else ramped in and out (a correction larger
+        # than max_camera_step spread over the window's ends); else backtracking: the largest fraction
+        # of the update that is smooth (all or nothing would leave a rejected window off d*, and then
+        # every later window's pull back from it would jump too)
+        if _smooth_enough(robot, q_work, q_new, start, rc.window, config):
+            q_work = q_new
+        elif (q_ramp := _ramped_update(robot, q_work, q_new, start, rc.window, config)) is not None:
+            q_work = q_ramp
+            counts["ramped"] += 1
         else:
-            counts["unsmooth"] += 1  # even the smallest fraction would make the camera jump: keep the path
-            break
+            for fraction in (f for f in config.update_fractions if f < 1.0):
+                q_try = q_work + fraction * (q_new - q_work)
+                if _smooth_enough(robot, q_work, q_try, start, rc.window, config):
+                    q_work = q_try
+                    counts["partial"] += 1
+                    break
+            else:
+                counts["unsmooth"] += 1  # even the smallest fraction would make the camera jump: keep the path
+                break
         # another round while the chunk about to be executed is still far off (its waypoints are final
         # once executed): large corrections take more than one round's steps
         errors = tuple(np.asarray(x) for x in rp.errors(q_work, sdf, robot, d_star))
@@ -201,16 +300,14 @@ def execute_path(
             e_dist[start:stop] = ed[start:stop]
             e_orient[start:stop] = eo[start:stop]
             timings["replan"] += time.perf_counter() - t_r
-        chunk = q_work[start:stop]
-        T_chunk = np.asarray(robot.camera_pose(chunk), np.float64)
-        for i, (q_i, T_i) in zip(range(start, stop), zip(chunk, T_chunk)):
-            if i > 0:
-                s_travel += float(np.linalg.norm(T_i[:3, 3] - poses[-1][:3, 3]))
-                executed.append(q_i)
-                poses.append(T_i)
+        steps, T_steps = _poses_through(robot, q_work, start, stop, config)
+        for j, ((i, q_i), T_i) in enumerate(zip(steps, T_steps)):
+            s_travel += float(np.linalg.norm(T_i[:3, 3] - poses[-1][:3, 3]))
+            executed.append(q_i)
+            poses.append(T_i)
             moved = np.linalg.norm(T_i[:3, 3] - last_T[:3, 3]) >= config.capture_spacing
             turned = _rotation_angle(last_T[:3, :3], T_i[:3, :3]) >= config.capture_angle
-            if i > 0 and (moved or turned or i == n - 1):
+            if moved or turned or (i == n - 1 and j == len(steps) - 1):
                 t_now = t0 + s_travel / config.speed
                 t_c = time.perf_counter()
                 frame = capture(q_i, t_now)
@@ -238,6 +335,8 @@ def execute_path(
         messages.append(f"{counts['skipped']} of {len(frames_i)} frames did not show the object and were skipped by M_c")
     if counts["partial"]:
         messages.append(f"{counts['partial']} replanning windows were applied in part (backtracking): the whole update jumped")
+    if counts["ramped"]:
+        messages.append(f"{counts['ramped']} replanning windows were ramped in and out (a step would have been longer than max_camera_step)")
     if counts["extra"]:
         messages.append(f"{counts['extra']} extra replanning rounds where a chunk was still off d* or the normal")
     if counts["unsmooth"]:
