@@ -40,11 +40,11 @@ class ExecutionConfig:
     # [m] ... or longer than this (and than that step was before it); an update that would be is first
     # ramped in from the executed waypoint and out to the next unoptimized one (per waypoint, in
     # sixteenths), else scaled down by update_fractions. Without the bound the growth rule ratchets
-    # (1 -> 3 -> 9 cm over successive windows): in session 6's table (seeds 0-3), 28 of ours' 44
-    # executed paths had steps of 10-46 cm, which the robot makes as joint-space swings off d* and
-    # the normal (armadillo seed 0: one of them put the hand 2.5 cm into the object). 0.03 smoothed
-    # more and cost more MDE on the 4 hardest trials (mean 16.3 -> 22.6 mm; 0.05: 18.6). None: the
-    # growth rule only
+    # (1 -> 3 -> 9 cm over successive windows): in session 6's table (seeds 0-3), 20 of ours' 44
+    # executed paths had camera steps of 10-46 cm between two waypoints (the baselines': at most 8 cm),
+    # which the robot makes as joint-space swings off d* and the normal (armadillo seed 0: one swing
+    # put the hand 2.5 cm into the object). Five of those trials, mean MDE / MOE: None 20.7 mm / 0.057,
+    # 0.03 23.6 mm / 0.032, 0.05 19.4 mm / 0.031. None: the growth rule only
     max_camera_step: float | None = 0.05
     update_fractions: tuple[float, ...] = (1.0, 0.5, 0.25, 0.125)  # tried in turn (backtracking); else dropped
     # [rad] nor may it make a joint step larger than this (or than the largest there before); measured
