@@ -37,6 +37,10 @@ def test_run_writes_every_output(sphere_runs):
     import kinematics
 
     np.testing.assert_allclose(np.asarray(kinematics.load_panda().camera_pose(tr["q"])), tr["T_world_cam"], atol=1e-4)
+    # it starts where the camera was, and the robot moves through every step: no camera jumps
+    np.testing.assert_allclose(tr["q"][0], tr["initial_q"][0])
+    steps = np.linalg.norm(np.diff(tr["T_world_cam"][:, :3, 3], axis=0), axis=1)
+    assert steps.max() <= 0.05, (int(steps.argmax()), float(steps.max()))
 
 
 def test_metrics_are_finite_and_in_range(sphere_runs):

@@ -196,7 +196,7 @@ def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, sto
             counts["rejected"] += 1  # a non-finite step was not applied; the path keeps its last finite values
             state = state._replace(n_rejected=state.n_rejected * 0)
         q_new = np.asarray(state.q, np.float64)
-        q_new[:start] = q_work[:start]  # executed waypoints never move
+        q_new[: max(start, 1)] = q_work[: max(start, 1)]  # executed waypoints (and the start) never move
         # the whole update if no camera step or joint jumps; else ramped in and out (a correction larger
         # than max_camera_step spread over the window's ends); else backtracking: the largest fraction
         # of the update that is smooth (all or nothing would leave a rejected window off d*, and then
@@ -257,7 +257,8 @@ def execute_path(
     params = ReplanParams(
         d_star=d_star, table_height=table_height, bound_center=np.asarray(region.center, np.float32),
         bound_radius=float(np.linalg.norm(region.half_extent)), groove_orient=config.groove_orient,
-        frozen=np.concatenate([np.zeros(n, bool) if frozen is None else np.asarray(frozen, bool),
+        # waypoint 0 is where the camera already is: never moved
+        frozen=np.concatenate([[True], np.zeros(n - 1, bool) if frozen is None else np.asarray(frozen, bool)[1:],
                                np.ones(n_pad - n, bool)]),
     )  # fmt: skip
     w = params.weights
