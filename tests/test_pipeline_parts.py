@@ -185,6 +185,10 @@ def test_configs_name_the_bad_field():
         ExecutionConfig(extra_rounds=-1)
     with pytest.raises(ValueError, match="max_joint_step"):
         ExecutionConfig(max_joint_step=0.0)
+    for name in ("max_camera_step", "interpolation_step", "pose_spacing"):
+        with pytest.raises(ValueError, match=name):
+            ExecutionConfig(**{name: -0.01})
+        assert getattr(ExecutionConfig(**{name: None}), name) is None
 
 
 def test_a_window_update_may_not_make_a_joint_jump(robot):

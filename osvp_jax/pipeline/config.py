@@ -76,7 +76,8 @@ class ExecutionConfig:
     # than this in some joint, the poses it passes through (this far apart) are executed poses too:
     # frames may be captured there and the metrics see them. None: waypoints only (a long step's
     # camera swing is then neither observed nor measured: session 6's table, re-measured through the
-    # swings, ours: MDE 5.5 -> 7.5 mm, MOE 0.0096 -> 0.0136; the baselines' paths barely change)
+    # swings with these settings, ours: MDE 5.5 -> 8.5 mm, MOE 0.0096 -> 0.0165; the baselines' barely
+    # change)
     interpolation_step: float | None = 0.05
     # [m] ... and where the camera travels more than 1.5x this between two waypoints, that step is cut
     # into pieces of about this length (the path's waypoint spacing), so that the metrics, which
