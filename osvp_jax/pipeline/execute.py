@@ -152,16 +152,19 @@ def _poses_through(robot, q_work: np.ndarray, start: int, stop: int, config: Exe
     lines = [joint_line(q_work[i - 1], q_work[i], config.interpolation_step) for i in idx]
     if not lines:
         return [], np.zeros((0, 4, 4))
+    T = _camera_poses(robot, np.concatenate([q_work[idx[0] - 1 : idx[0]], *lines]))
+    refined = False
     if config.interpolation_step is not None and config.pose_spacing is not None:
-        T = _camera_poses(robot, np.concatenate([q_work[idx[0] - 1 : idx[0]], *lines]))
         p, n = T[:, :3, 3], np.cumsum([0] + [len(line) for line in lines])
         for k, i in enumerate(idx):
             travel = np.linalg.norm(np.diff(p[n[k] : n[k + 1] + 1], axis=0), axis=1).sum()
             if travel > 1.5 * config.pose_spacing:
                 n_steps = max(int(np.ceil(travel / config.pose_spacing)), len(lines[k]))
                 lines[k] = joint_line(q_work[i - 1], q_work[i], np.abs(q_work[i] - q_work[i - 1]).max() / n_steps)
+                refined = True
     steps = [(i, q_i) for i, line in zip(idx, lines) for q_i in line]
-    return steps, _camera_poses(robot, np.asarray([q for _, q in steps]))
+    # the poses of the first pass serve unless a step was cut finer (then only that chunk's FK again)
+    return steps, (_camera_poses(robot, np.asarray([q for _, q in steps])) if refined else T[1:])
 
 
 def _camera_poses(robot, q: np.ndarray) -> np.ndarray:
