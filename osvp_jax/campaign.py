@@ -25,6 +25,8 @@ Files in `out_dir`:
 Resuming: run the same call again. Trials already in results.csv are skipped (failed ones too,
 unless retry_failed=True, which drops their rows and reruns them), so an interrupted campaign,
 resumed, ends with the same rows (in another order) and the same table.md as one never stopped.
+A results.csv recorded before a metric was added resumes too: it is rewritten with today's columns,
+NaN in the new ones for the old rows.
 
 Parallel trials (workers > 1) run in "spawn" worker processes (each imports jax afresh), so
 trial_fn must be picklable: a module-level function or a functools.partial of one (no lambdas,
@@ -59,7 +61,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 #: The metrics every trial reports (NaN when failed). Units: m, m, 1 (1 - cos), 1/m^2, m^2, m,
-#: fraction, count, s, s, m.
+#: fraction, m, count, s, s, m. clearance_m is the robot's least distance from the object (negative:
+#: it touched it); campaigns recorded before it existed read as NaN there.
 METRIC_KEYS = (
     "path_length_m",
     "mde_m",
@@ -68,6 +71,7 @@ METRIC_KEYS = (
     "chamfer_sq_m2",
     "chamfer_m",
     "coverage",
+    "clearance_m",
     "n_views",
     "planning_s",
     "total_s",
@@ -91,6 +95,8 @@ _TABLE_I = (
 _FURTHER = (
     ("chamfer_m", "CD (distance) [m]"),
     ("coverage", "coverage"),
+    ("clearance_m", "clearance [m]"),
+    ("n_contact", "in contact"),
     ("n_views", "views"),
     ("planning_s", "planning [s]"),
     ("total_s", "total [s]"),
@@ -211,12 +217,20 @@ def _header_line() -> str:
     return ",".join(COLUMNS) + "\n"
 
 
+def _is_campaign_header(header: Sequence[str]) -> bool:
+    """COLUMNS, or those of a campaign recorded before some metrics existed (COLUMNS less some of
+    METRIC_KEYS, in order): its rows read with NaN for the missing metrics."""
+    metrics = list(header[4:-1])
+    return (tuple(header[:4]) == COLUMNS[:4] and header[-1:] == ["reason"]
+            and metrics == [k for k in METRIC_KEYS if k in metrics])  # fmt: skip
+
+
 def _parse_rows(text: str, path: Path) -> list[dict]:
     reader = csv.reader(io.StringIO(text))
     header = next(reader, None)
     if header is None:
         return []
-    if tuple(header) != COLUMNS:
+    if not _is_campaign_header(header):
         raise ValueError(
             f"{path} has the columns {header}, not those of a campaign ({list(COLUMNS)}); "
             "it was left as it is: use another out_dir or move the file away"
@@ -224,9 +238,10 @@ def _parse_rows(text: str, path: Path) -> list[dict]:
     rows = []
     for fields in reader:
         line = reader.line_num
-        if len(fields) != len(COLUMNS):
-            raise ValueError(f"{path}, line {line}: expected {len(COLUMNS)} fields, got {len(fields)}")
-        row = dict(zip(COLUMNS, fields))
+        if len(fields) != len(header):
+            raise ValueError(f"{path}, line {line}: expected {len(header)} fields, got {len(fields)}")
+        row = {k: "nan" for k in METRIC_KEYS} | dict(zip(header, fields))
+        row = {k: row[k] for k in COLUMNS}
         try:
             row["seed"] = int(row["seed"])
             for k in METRIC_KEYS:
@@ -240,8 +255,9 @@ def _parse_rows(text: str, path: Path) -> list[dict]:
 
 
 def read_results(path: str | os.PathLike) -> list[dict]:
-    """The rows of a results.csv (file order; a torn last line is ignored): dicts with keys COLUMNS.
-    ValueError naming the file for other columns or a malformed line."""
+    """The rows of a results.csv (file order; a torn last line is ignored): dicts with keys COLUMNS
+    (NaN for the metrics a file recorded before they existed lacks). ValueError naming the file for
+    other columns or a malformed line."""
     path = Path(path)
     data = path.read_bytes()
     if data and not data.endswith(b"\n"):
@@ -263,7 +279,7 @@ def _fsync_write(path: Path, text: str) -> None:
 
 def _load_for_resume(path: Path) -> tuple[list[dict], bool]:
     """Rows of an existing results.csv, deduplicated (the last row of a trial wins); whether the
-    file must be rewritten (a torn last line or duplicates)."""
+    file must be rewritten (a torn last line, duplicates, or an older campaign's columns)."""
     if not path.exists():
         return [], True
     raw = path.read_bytes()
@@ -272,7 +288,7 @@ def _load_for_resume(path: Path) -> tuple[list[dict], bool]:
     by_key = {}
     for row in rows:
         by_key[_key(row)] = row
-    dirty |= len(by_key) != len(rows) or not raw
+    dirty |= len(by_key) != len(rows) or not raw or not raw.startswith(_header_line().encode())  # older columns
     return list(by_key.values()), dirty
 
 
@@ -311,6 +327,7 @@ def _group(rows: Sequence[Mapping], method: str) -> dict:
         "n_ok": len(ok),
         "n_failed": len(mine) - len(ok),
         "metrics": {k: _stats(_float(r[k]) for r in ok) for k in METRIC_KEYS},
+        "n_contact": sum(_float(r["clearance_m"]) < 0 for r in ok),  # trials whose robot touched the object
         "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
     }
 
@@ -348,7 +365,7 @@ def _markdown(groups: Mapping[str, dict], columns) -> list[str]:
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 2 + ["---:"] * len(columns)) + "|"]
     for m, g in groups.items():
         cells = [_DISPLAY.get(m, m), f"{g['n_ok']} / {g['n_failed']}"]
-        cells += [_cell(g["metrics"][k]) for k, _ in columns]
+        cells += [str(g[k]) if k in g else _cell(g["metrics"][k]) for k, _ in columns]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

@@ -167,7 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     m = outcome.metrics
     print(f"{outcome.object} / {args.method} / seed {args.seed}: {m['n_views']} views, path {m['path_length_m']:.2f} m, "
           f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
-          f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, {m['total_s']:.0f} s")  # fmt: skip
+          f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, {m['total_s']:.0f} s")  # fmt: skip
     print(f"outputs in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())))
     return 0
 

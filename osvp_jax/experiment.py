@@ -120,9 +120,11 @@ class SimulatedCamera:
 
 
 def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: SimulatedCamera, config: TrialConfig,
-                    seed: int = 0) -> dict:  # fmt: skip
+                    seed: int = 0, robot=None) -> dict:  # fmt: skip
     """Section V-A against the ground truth: L, MDE, MOE over all executed poses, PDSA over all frames,
-    Chamfer (squared [m^2] as in the paper, and mean distance [m]) of the reconstruction, coverage."""
+    Chamfer (squared [m^2] as in the paper, and mean distance [m]) of the reconstruction, coverage;
+    and, given the robot, its clearance from the object over all executed poses (at most
+    ExecutionConfig.interpolation_step apart in every joint; NaN without the robot)."""
     d_star = config.pipeline.d_star
     T = result.execution.T_world_cam
     p = T[:, :3, 3]
@@ -142,6 +144,8 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         "chamfer_sq_m2": float(chamfer_sq),
         "chamfer_m": float(chamfer_m),
         "coverage": metrics.coverage(samples, result.cloud, config.coverage_radius),
+        "clearance_m": math.nan if robot is None else metrics.clearance(
+            np.asarray(robot.sphere_centers(jnp.asarray(result.execution.q, robot.lower.dtype))), robot.sphere_radii, gt.sdf),
         "n_views": int(result.plan.n_views),
         "planning_s": float(result.timings["planning_s"]),
         "total_s": float(result.timings["total_s"]),
@@ -186,7 +190,7 @@ def run_trial(
             _write_json(out / "metrics.json", {**nan_metrics(config), "status": "failed", "reason": reason})
         return TrialOutcome(name, method, seed, "failed", reason, nan_metrics(config), None)
     gt = world.GroundTruth.from_scene(scene)
-    m = compute_metrics(result, gt, camera, config, seed)
+    m = compute_metrics(result, gt, camera, config, seed, robot)
     if out is not None:
         write_outputs(out, result, m, robot, gt, config, plots=plots, meshes=meshes)
     return TrialOutcome(name, method, seed, "ok", "", m, result)

@@ -97,6 +97,42 @@ def test_retry_failed_replaces_the_failed_rows(reference, tmp_path):
     assert result.n_failed == 2  # the reported failures fail again
 
 
+def test_a_campaign_recorded_before_a_metric_resumes_with_nan_there(reference, tmp_path):
+    ref_out, _ = reference
+    lines = (ref_out / "results.csv").read_text().splitlines()
+    drop = COLUMNS.index("clearance_m")
+    old = ["," .join(f for i, f in enumerate(line.split(",")) if i != drop) for line in lines]  # no commas in reasons
+    (tmp_path / "results.csv").write_text("\n".join(old) + "\n")
+    rows, ref_rows = read_results(tmp_path / "results.csv"), read_results(ref_out / "results.csv")
+    assert [campaign._key(r) for r in rows] == [campaign._key(r) for r in ref_rows]
+    for r, ref in zip(rows, ref_rows):
+        assert math.isnan(r["clearance_m"])
+        assert all(r[k] == ref[k] or (math.isnan(r[k]) and math.isnan(ref[k])) for k in COLUMNS if k != "clearance_m")
+    result = run(tmp_path)  # nothing to run; the file gets today's columns
+    assert result.n_run == 0 and (tmp_path / "results.csv").read_text().splitlines()[0] == ",".join(COLUMNS)
+    assert all(math.isnan(r["clearance_m"]) for r in read_results(tmp_path / "results.csv"))
+    # metrics out of order, or unknown, are not a campaign's
+    swapped = list(COLUMNS)
+    swapped[4], swapped[5] = swapped[5], swapped[4]
+    (tmp_path / "results.csv").write_text(",".join(swapped) + "\n")
+    with pytest.raises(ValueError, match="not those of a campaign"):
+        read_results(tmp_path / "results.csv")
+
+
+def test_the_table_counts_trials_in_contact():
+    rows = [{"object": "a", "method": "ours", "seed": s, "status": "ok", "reason": "", **metrics_for("a", "ours", s),
+             "clearance_m": c} for s, c in enumerate([-0.004, 0.02, math.nan, -0.0])]  # fmt: skip
+    rows.append({**rows[0], "seed": 9, "status": "failed", "clearance_m": -1.0})
+    table = format_table(rows)
+    assert _cell(table, "All objects", "Ours", 1) == "4 / 1"
+    body = table.split("## All objects\n")[1].splitlines()
+    h = next(i for i, l in enumerate(body) if "in contact" in l)  # the further metrics' table
+    cells = lambda line: [c.strip() for c in line.strip("|").split("|")]  # noqa: E731
+    ours = cells(next(l for l in body[h:] if l.startswith("| Ours |")))
+    assert ours[cells(body[h]).index("in contact")] == "1"  # -0.004; 0 is touching, not in it; NaN unknown
+    assert json.loads(json.dumps(campaign.summarize(rows)))["overall"]["ours"]["n_contact"] == 1
+
+
 def _cell(table: str, section: str, method: str, column: int) -> str:
     body = table.split(f"## {section}\n")[1]
     line = next(l for l in body.splitlines() if l.startswith(f"| {method} |"))

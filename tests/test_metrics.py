@@ -81,6 +81,21 @@ def test_pdsa_counts_surface_hits_only():
     assert metrics.pdsa(hits, area) == pytest.approx(500 / area)
 
 
+def test_clearance_of_spheres_passing_the_object():
+    # two spheres (radii 2 cm, 5 cm) on a line through the object's centre: the nearer one decides
+    radii = np.array([0.02, 0.05])
+    along = np.array([0.0, 0.0, 1.0])
+    d = np.array([0.30, 0.16, 0.11, 0.25])  # the 2 cm sphere's centre distance from CENTER per pose
+    centers = np.stack([CENTER + d[:, None] * along, CENTER + (d[:, None] + 0.2) * along], axis=1)
+    expect = np.minimum(d - R_SPHERE - 0.02, d + 0.2 - R_SPHERE - 0.05)
+    np.testing.assert_allclose(metrics.clearances(centers, radii, sphere_sdf), expect, atol=1e-12)
+    assert metrics.clearance(centers, radii, sphere_sdf) == pytest.approx(0.11 - 0.1 - 0.02, abs=1e-12)  # -1 cm: inside
+    with pytest.raises(ValueError, match=r"\(N, 2, 3\) for 2 radii"):
+        metrics.clearance(centers[:, :1], radii, sphere_sdf)
+    with pytest.raises(ValueError, match="no pose"):
+        metrics.clearance(np.zeros((0, 2, 3)), radii, sphere_sdf)
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         metrics.path_length(np.zeros((5, 2)))

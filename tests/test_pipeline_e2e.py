@@ -41,6 +41,11 @@ def test_run_writes_every_output(sphere_runs):
     np.testing.assert_allclose(tr["q"][0], tr["initial_q"][0])
     steps = np.linalg.norm(np.diff(tr["T_world_cam"][:, :3, 3], axis=0), axis=1)
     assert steps.max() <= 0.05, (int(steps.argmax()), float(steps.max()))
+    # the robot's clearance from the mesh (icosphere faces within 12 um of r) = the analytic sphere's
+    robot, c = kinematics.load_panda(), world.make_scene("sphere").object_center
+    phi = np.linalg.norm(np.asarray(robot.sphere_centers(tr["q"]), np.float64) - c, axis=-1) - 0.06
+    clearance = (phi - np.asarray(robot.sphere_radii)).min()
+    assert m["clearance_m"] == pytest.approx(clearance, abs=1e-4) and clearance > 0.0
 
 
 def test_metrics_are_finite_and_in_range(sphere_runs):
