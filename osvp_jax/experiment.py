@@ -213,7 +213,8 @@ def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config:
     ex = result.execution
     T_init = np.asarray(robot.camera_pose(ex.q_initial), np.float64)
     np.savez_compressed(
-        out / "trajectory.npz", q=ex.q, T_world_cam=ex.T_world_cam, initial_T_world_cam=T_init,
+        out / "trajectory.npz", q=ex.q, T_world_cam=ex.T_world_cam, waypoint_index=ex.waypoint_index,
+        initial_T_world_cam=T_init,
         initial_q=ex.q_initial, frame_index=ex.frame_index, frame_T_world_cam=ex.frame_T_world_cam,
         frame_time=ex.frame_time, e_dist_model=ex.e_dist_model, e_orient_model=ex.e_orient_model,
         views_T_world_cam=result.plan.T_world_cam,

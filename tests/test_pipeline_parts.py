@@ -308,6 +308,9 @@ def test_execution_moves_through_a_long_step_and_measures_it(robot):
     assert steps.max() <= 0.0105 and np.abs(np.diff(even.q, axis=0)).max() <= 0.05
     for wp in q:  # every waypoint is executed, in order
         assert np.min(np.abs(ex.q - wp).max(1)) < 1e-12
+    # each executed pose knows its waypoint: 0, 1..6, the swing's 9 poses on the way to 7, then 8..11
+    assert ex.waypoint_index.tolist() == list(range(7)) + [7] * 9 + list(range(8, 12))
+    np.testing.assert_array_equal(ex.q[[np.flatnonzero(ex.waypoint_index == i)[-1] for i in range(12)]], q)
     np.testing.assert_allclose(ex.T_world_cam, np.asarray(robot.camera_pose(ex.q)), atol=1e-5)
     # frames every capture_spacing along the swing (it is ~20 cm: at least two there), the last at the end
     assert ex.n_frames >= 3 and np.allclose(ex.frame_T_world_cam[-1], ex.T_world_cam[-1], atol=1e-5)

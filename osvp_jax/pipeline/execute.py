@@ -41,13 +41,15 @@ Capture = Callable[[np.ndarray, float], Frame]
 class Execution:
     """What was executed: q (M, 7) [rad] and T_world_cam (M, 4, 4) per executed pose (the N waypoints
     and, where a step between two is long, the poses passed through on the joint-space line, see
-    ExecutionConfig.interpolation_step); the path as planned before any optimization q_initial (N, 7);
+    ExecutionConfig.interpolation_step), waypoint_index (M,) the waypoint each is on the way to (0 for the
+    start); the path as planned before any optimization q_initial (N, 7);
     the frames' waypoint indices (the waypoint being moved to), poses and times; the errors the
     planner's own SDF predicted per waypoint (N,) (e_dist [m], e_orient) at the last replanning before
     it; timings [s] and messages."""
 
     q: np.ndarray
     T_world_cam: np.ndarray
+    waypoint_index: np.ndarray
     q_initial: np.ndarray
     frame_index: np.ndarray
     frame_T_world_cam: np.ndarray
@@ -293,6 +295,7 @@ def execute_path(
     frames_i, frames_T, frames_t = [], [], []
     executed = [q_path[0]]
     poses = [T_exec[0]]
+    towards = [0]
     counts = collections.Counter()
     for k, start in enumerate(range(0, n, rc.stride)):
         stop = min(start + rc.stride, n)
@@ -309,6 +312,7 @@ def execute_path(
             s_travel += float(np.linalg.norm(T_i[:3, 3] - poses[-1][:3, 3]))
             executed.append(q_i)
             poses.append(T_i)
+            towards.append(i)
             moved = np.linalg.norm(T_i[:3, 3] - last_T[:3, 3]) >= config.capture_spacing
             turned = _rotation_angle(last_T[:3, :3], T_i[:3, :3]) >= config.capture_angle
             if moved or turned or (i == n - 1 and j == len(steps) - 1):
@@ -346,7 +350,7 @@ def execute_path(
     if counts["unsmooth"]:
         messages.append(f"{counts['unsmooth']} replanning windows were not applied: the camera would have jumped")
     return Execution(
-        q=np.asarray(executed), T_world_cam=np.asarray(poses), q_initial=q_path,
+        q=np.asarray(executed), T_world_cam=np.asarray(poses), waypoint_index=np.asarray(towards, int), q_initial=q_path,
         frame_index=np.asarray(frames_i, int), frame_T_world_cam=np.asarray(frames_T).reshape(-1, 4, 4),
         frame_time=np.asarray(frames_t), e_dist_model=e_dist, e_orient_model=e_orient, timings=timings,
         messages=tuple(messages),
