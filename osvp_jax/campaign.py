@@ -335,7 +335,7 @@ def _group(rows: Sequence[Mapping], method: str) -> dict:
 def summarize(rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None) -> dict:
     """Per method, over the ok trials of all objects pooled ("overall") and of each object: n_ok,
     n_failed, and mean, SD (sample, ddof=1; None for fewer than 2) and n of every metric (non-finite
-    values left out), plus the failure reasons and their counts. Orders: `methods` (default: Table
+    values left out), n_contact (ok trials with clearance_m < 0), and the failure reasons and their counts. Orders: `methods` (default: Table
     I's, then the others sorted) and `objects` (default sorted); groups without rows are left out."""
     methods, objects = _orders(rows, methods, objects)
     out = {"methods": methods, "objects": objects, "n_rows": len(rows), "overall": {}, "per_object": {}}
@@ -373,7 +373,8 @@ def _markdown(groups: Mapping[str, dict], columns) -> list[str]:
 def format_table(rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None) -> str:
     """Table I of the paper as Markdown: rows = methods, columns = L [m], MDE [m], MOE, PDSA [1/m²],
     CD [m²], each "mean ± SD" over the ok trials (SD sample, "–" for fewer than 2), with the counts
-    of ok and failed trials; then the further metrics (CD as a distance, coverage, views, timings, d*);
+    of ok and failed trials; then the further metrics (CD as a distance, coverage, the robot's clearance
+    from the object and how many trials touched it, views, timings, d*);
     for all objects pooled, then per object. A pure function of the rows (see `summarize`)."""
     s = summarize(rows, methods=methods, objects=objects)
     out = ["# Table I: comparison of the methods", ""]
