@@ -101,7 +101,7 @@ def test_a_campaign_recorded_before_a_metric_resumes_with_nan_there(reference, t
     ref_out, _ = reference
     lines = (ref_out / "results.csv").read_text().splitlines()
     drop = COLUMNS.index("clearance_m")
-    old = ["," .join(f for i, f in enumerate(line.split(",")) if i != drop) for line in lines]  # no commas in reasons
+    old = [",".join(f for i, f in enumerate(line.split(",")) if i != drop) for line in lines]  # no commas in reasons
     (tmp_path / "results.csv").write_text("\n".join(old) + "\n")
     rows, ref_rows = read_results(tmp_path / "results.csv"), read_results(ref_out / "results.csv")
     assert [campaign._key(r) for r in rows] == [campaign._key(r) for r in ref_rows]
