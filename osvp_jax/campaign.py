@@ -585,6 +585,20 @@ def _lock(out_dir: Path):
         yield
 
 
+def rewrite_results(out_dir: str | os.PathLike, rows: Sequence[Mapping], *, methods=None, objects=None) -> Path:
+    """Replace out_dir/results.csv with `rows` (today's columns) and write table.md and summary.json
+    from them, under the folder's campaign lock (used to re-measure recorded trials); returns the CSV."""
+    out_dir = Path(out_dir)
+    with _lock(out_dir):
+        csv_path = out_dir / "results.csv"
+        _fsync_write(csv_path, _header_line() + "".join(_format_line(r) for r in rows))
+        write_table(rows, out_dir / "table.md", methods=methods, objects=objects)
+        old = out_dir / "summary.json"
+        keep = {k: v for k, v in (json.loads(old.read_text()) if old.exists() else {}).items() if k in ("n_planned", "complete")}
+        write_summary(rows, old, methods=methods, objects=objects, extra=keep)
+    return csv_path
+
+
 def run_campaign(
     objects: Sequence[str],
     methods: Sequence[str],

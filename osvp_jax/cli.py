@@ -179,6 +179,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     from osvp_jax import campaign, experiment
 
+    if args.remeasure:
+        try:
+            rows = experiment.remeasure_campaign(args.out, _trial_config(args), progress=not args.quiet)
+        except ValueError as err:
+            print(f"osvp-jax bench: {err}", file=sys.stderr)
+            return 2
+        print(Path(args.out, "table.md").read_text())
+        print(f"re-measured {sum(r['status'] == 'ok' for r in rows)} ok trials; results in {Path(args.out, 'results.csv')}")
+        return 0
     try:
         objects = campaign.resolve_objects(args.objects)
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -264,6 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "(default: DIR/.jax_cache)")  # fmt: skip
     bench.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
     bench.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
+    bench.add_argument("--remeasure", action="store_true",
+                       help="run nothing: recompute L, MDE, MOE and the robot's clearance of the trials recorded in "
+                       "--out from their trajectories with today's metrics (PDSA, CD, coverage as recorded), and "
+                       "rewrite results.csv and table.md (for a campaign recorded before a metric changed)")  # fmt: skip
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     bench.set_defaults(func=cmd_bench)
     return parser

@@ -127,7 +127,6 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
     ExecutionConfig.interpolation_step apart in every joint; NaN without the robot)."""
     d_star = config.pipeline.d_star
     T = result.execution.T_world_cam
-    p = T[:, :3, 3]
     samples, _ = gt.surface_samples(config.n_surface_samples, seed=seed)
     if result.reconstruction is not None and len(result.reconstruction.faces):
         import trimesh
@@ -136,21 +135,66 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         chamfer_sq, chamfer_m = metrics.chamfer(recon_pts, samples)
     else:
         chamfer_sq = chamfer_m = math.nan
+    path = path_metrics(result.execution.q, T, robot, gt, d_star)
     return {
-        "path_length_m": metrics.path_length(p),
-        "mde_m": metrics.mde(p, gt.sdf, d_star),
-        "moe": metrics.moe(T, gt.normals),
+        **{k: path[k] for k in ("path_length_m", "mde_m", "moe")},
         "pdsa_per_m2": metrics.pdsa(sum(camera.object_pixels), gt.area),
         "chamfer_sq_m2": float(chamfer_sq),
         "chamfer_m": float(chamfer_m),
         "coverage": metrics.coverage(samples, result.cloud, config.coverage_radius),
-        "clearance_m": math.nan if robot is None else metrics.clearance(
-            np.asarray(robot.sphere_centers(jnp.asarray(result.execution.q, robot.lower.dtype))), robot.sphere_radii, gt.sdf),
+        "clearance_m": path["clearance_m"],
         "n_views": int(result.plan.n_views),
         "planning_s": float(result.timings["planning_s"]),
         "total_s": float(result.timings["total_s"]),
         "d_star_m": float(d_star),
     }
+
+
+def path_metrics(q, T_world_cam, robot, gt: world.GroundTruth, d_star: float) -> dict:
+    """The metrics of an executed path alone (joint path q (M, 7), its camera poses (M, 4, 4)): L, MDE,
+    MOE (Section V-A) and the robot's clearance from the object (NaN without the robot)."""
+    p = np.asarray(T_world_cam)[:, :3, 3]
+    clearance = math.nan
+    if robot is not None:
+        centers = np.asarray(robot.sphere_centers(jnp.asarray(q, robot.lower.dtype)))
+        clearance = metrics.clearance(centers, robot.sphere_radii, gt.sdf)
+    return {"path_length_m": metrics.path_length(p), "mde_m": metrics.mde(p, gt.sdf, d_star),
+            "moe": metrics.moe(T_world_cam, gt.normals), "clearance_m": clearance}  # fmt: skip
+
+
+def remeasure_campaign(out_dir, config: TrialConfig = TrialConfig(), progress: bool = True) -> list[dict]:
+    """Re-measure the recorded trials of a campaign folder with today's metrics: for every ok row of
+    out_dir/results.csv, L, MDE, MOE and the clearance from its trajectory.npz, the joint path taken
+    through the poses the executor passes through (`poses_along`: a path recorded before the executor
+    moved through long steps gets them; a recent one stays as it is); PDSA, CD and coverage stay as
+    recorded (they need the frames). Rewrites results.csv, table.md and summary.json; returns the rows.
+    ValueError naming the file for a missing results.csv or trajectory."""
+    from osvp_jax import campaign
+    from osvp_jax.pipeline.execute import poses_along
+
+    out = Path(out_dir)
+    csv_path = out / "results.csv"
+    if not csv_path.is_file():
+        raise ValueError(f"{csv_path}: no results.csv (is {out} a campaign folder?)")
+    rows = campaign.read_results(csv_path)
+    ok = [r for r in rows if r["status"] == "ok"]
+    missing = [campaign.trial_dir_for(out, r["object"], r["method"], r["seed"]) / "trajectory.npz" for r in ok]
+    missing = [str(f) for f in missing if not f.is_file()]
+    if missing:
+        raise ValueError(f"{len(missing)} ok trials have no trajectory to re-measure, e.g. {missing[0]}")
+    from tqdm.auto import tqdm
+
+    scenes: dict = {}
+    for r in tqdm(ok, desc="re-measuring", unit="trial", disable=not progress):
+        if r["object"] not in scenes:
+            scene = world.make_scene(r["object"])
+            scenes[r["object"]] = (scene.robot, world.GroundTruth.from_scene(scene))
+        robot, gt = scenes[r["object"]]
+        tr = np.load(campaign.trial_dir_for(out, r["object"], r["method"], r["seed"]) / "trajectory.npz")
+        q, T, _ = poses_along(robot, tr["q"], config.pipeline.execution)
+        r.update(path_metrics(q, T, robot, gt, float(r["d_star_m"])))
+    campaign.rewrite_results(out, rows)
+    return rows
 
 
 def nan_metrics(config: TrialConfig) -> dict:
@@ -249,4 +293,5 @@ def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfi
 
 
 __all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "campaign_trial", "TrialConfig", "TrialOutcome", "compute_metrics",
+           "path_metrics", "remeasure_campaign",
            "initial_configuration", "nan_metrics", "run_trial", "write_outputs", "write_plots"]  # fmt: skip

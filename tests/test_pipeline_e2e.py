@@ -48,6 +48,25 @@ def test_run_writes_every_output(sphere_runs):
     assert m["clearance_m"] == pytest.approx(clearance, abs=1e-4) and clearance > 0.0
 
 
+def test_bench_remeasure_recomputes_the_path_metrics(sphere_runs, tmp_path):
+    from osvp_jax import campaign
+
+    _, out, _ = sphere_runs
+    m = json.loads((out / "metrics.json").read_text())
+    wrong = {**{k: m[k] for k in experiment.METRIC_KEYS}, "mde_m": 1.0, "moe": 1.0, "clearance_m": float("nan")}
+    campaign.rewrite_results(tmp_path, [campaign.make_row("sphere", "ours", 0, {"status": "ok", **wrong})])
+    tdir = campaign.trial_dir_for(tmp_path, "sphere", "ours", 0)
+    tdir.mkdir(parents=True)
+    (tdir / "trajectory.npz").write_bytes((out / "trajectory.npz").read_bytes())
+    assert cli.main(["bench", "--remeasure", "--out", str(tmp_path), "--quiet"]) == 0
+    (row,) = campaign.read_results(tmp_path / "results.csv")
+    for k in ("path_length_m", "mde_m", "moe", "clearance_m"):  # the recorded path is re-measured as it is
+        assert row[k] == pytest.approx(m[k], rel=1e-5, abs=1e-7), k
+    assert row["pdsa_per_m2"] == m["pdsa_per_m2"] and "in contact" in (tmp_path / "table.md").read_text()
+    (tdir / "trajectory.npz").unlink()
+    assert cli.main(["bench", "--remeasure", "--out", str(tmp_path), "--quiet"]) == 2  # names the missing file
+
+
 def test_metrics_are_finite_and_in_range(sphere_runs):
     _, out, _ = sphere_runs
     m = json.loads((out / "metrics.json").read_text())

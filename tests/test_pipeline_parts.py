@@ -308,6 +308,15 @@ def test_execution_moves_through_a_long_step_and_measures_it(robot):
     assert steps.max() <= 0.0105 and np.abs(np.diff(even.q, axis=0)).max() <= 0.05
     for wp in q:  # every waypoint is executed, in order
         assert np.min(np.abs(ex.q - wp).max(1)) < 1e-12
+    # poses_along: the same poses from the joint path alone, and a recorded path comes back as it is
+    from osvp_jax.pipeline.execute import poses_along
+
+    cfg = ExecutionConfig(interpolation_step=0.05, pose_spacing=0.01)
+    q_a, T_a, i_a = poses_along(robot, q, cfg)
+    np.testing.assert_array_equal(q_a, even.q)
+    np.testing.assert_array_equal(i_a, even.waypoint_index)
+    np.testing.assert_allclose(T_a, even.T_world_cam, atol=1e-6)
+    assert len(poses_along(robot, even.q, cfg)[0]) == len(even.q)
     # each executed pose knows its waypoint: 0, 1..6, the swing's 9 poses on the way to 7, then 8..11
     assert ex.waypoint_index.tolist() == list(range(7)) + [7] * 9 + list(range(8, 12))
     np.testing.assert_array_equal(ex.q[[np.flatnonzero(ex.waypoint_index == i)[-1] for i in range(12)]], q)

@@ -169,6 +169,18 @@ def _poses_through(robot, q_work: np.ndarray, start: int, stop: int, config: Exe
     return steps, (_camera_poses(robot, np.asarray([q for _, q in steps])) if refined else T[1:])
 
 
+def poses_along(robot, q_path: np.ndarray, config: ExecutionConfig = ExecutionConfig()):
+    """The poses the executor passes through along the joint path q_path (N, 7) without replanning
+    (`_poses_through` over the whole path): (q (M, 7), T_world_cam (M, 4, 4), waypoint_index (M,)).
+    A path this executor recorded (Execution.q) comes back as it is, up to the odd extra pose where a
+    recorded step is a little over 1.5 pose_spacing; a path of waypoints gets the poses in between."""
+    q_path = np.asarray(q_path, np.float64)
+    steps, T = _poses_through(robot, q_path, 0, len(q_path), config)
+    q = np.concatenate([q_path[:1], np.asarray([q_i for _, q_i in steps]).reshape(-1, q_path.shape[1])])
+    T = np.concatenate([_camera_poses(robot, q_path[:1]), T.reshape(-1, 4, 4)])
+    return q, T, np.asarray([0] + [i for i, _ in steps], int)
+
+
 def _camera_poses(robot, q: np.ndarray) -> np.ndarray:
     """Camera poses (k, 4, 4) of q (k, 7), evaluated in batches padded to a multiple of 32 so that the
     varying number of poses per chunk reuses a few compilations."""
