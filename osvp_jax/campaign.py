@@ -277,6 +277,11 @@ def _fsync_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _write_rows(path: Path, rows: Iterable[Mapping]) -> None:
+    """Replace the results.csv at `path` with the header and `rows` (atomically)."""
+    _fsync_write(path, _header_line() + "".join(_format_line(r) for r in rows))
+
+
 def _load_for_resume(path: Path) -> tuple[list[dict], bool]:
     """Rows of an existing results.csv, deduplicated (the last row of a trial wins); whether the
     file must be rewritten (a torn last line, duplicates, or an older campaign's columns)."""
@@ -591,7 +596,7 @@ def rewrite_results(out_dir: str | os.PathLike, rows: Sequence[Mapping], *, meth
     out_dir = Path(out_dir)
     with _lock(out_dir):
         csv_path = out_dir / "results.csv"
-        _fsync_write(csv_path, _header_line() + "".join(_format_line(r) for r in rows))
+        _write_rows(csv_path, rows)
         write_table(rows, out_dir / "table.md", methods=methods, objects=objects)
         old = out_dir / "summary.json"
         keep = {k: v for k, v in (json.loads(old.read_text()) if old.exists() else {}).items() if k in ("n_planned", "complete")}
@@ -661,7 +666,7 @@ def run_campaign(
             rows = [r for r in rows if not (r["status"] == "failed" and _key(r) in order)]
             dirty |= len(rows) != n_before
         if dirty:
-            _fsync_write(csv_path, _header_line() + "".join(_format_line(r) for r in rows))
+            _write_rows(csv_path, rows)
         done = {_key(r): r for r in rows}
         todo = [k for k in plan if k not in done]
         n_skipped = len(plan) - len(todo)

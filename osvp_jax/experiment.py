@@ -178,20 +178,19 @@ def remeasure_campaign(out_dir, config: TrialConfig = TrialConfig(), progress: b
         raise ValueError(f"{csv_path}: no results.csv (is {out} a campaign folder?)")
     rows = campaign.read_results(csv_path)
     ok = [r for r in rows if r["status"] == "ok"]
-    missing = [campaign.trial_dir_for(out, r["object"], r["method"], r["seed"]) / "trajectory.npz" for r in ok]
-    missing = [str(f) for f in missing if not f.is_file()]
+    files = [campaign.trial_dir_for(out, r["object"], r["method"], r["seed"]) / "trajectory.npz" for r in ok]
+    missing = [str(f) for f in files if not f.is_file()]
     if missing:
         raise ValueError(f"{len(missing)} ok trials have no trajectory to re-measure, e.g. {missing[0]}")
     from tqdm.auto import tqdm
 
     scenes: dict = {}
-    for r in tqdm(ok, desc="re-measuring", unit="trial", disable=not progress):
+    for r, file in tqdm(list(zip(ok, files)), desc="re-measuring", unit="trial", disable=not progress):
         if r["object"] not in scenes:
             scene = world.make_scene(r["object"])
             scenes[r["object"]] = (scene.robot, world.GroundTruth.from_scene(scene))
         robot, gt = scenes[r["object"]]
-        tr = np.load(campaign.trial_dir_for(out, r["object"], r["method"], r["seed"]) / "trajectory.npz")
-        q, T, _ = poses_along(robot, tr["q"], config.pipeline.execution)
+        q, T, _ = poses_along(robot, np.load(file)["q"], config.pipeline.execution)
         r.update(path_metrics(q, T, robot, gt, float(r["d_star_m"])))
     campaign.rewrite_results(out, rows)
     return rows
