@@ -15,8 +15,10 @@ Radii are scaled to what the Panda reaches around our objects: each is clipped t
 [r + 0.15 m, r + 0.35 m], r the prior's radius (the camera then stays inside the depth range, above
 the 0.1 m minimum depth, and most of the hemisphere stays reachable). DM-OSVP's spacing constraint
 between selected views is left out. Candidates the Panda cannot reach (IK, limits, collisions) are
-dropped, as for ours. The path between views is the same SLERP about the centre, which keeps the
-camera on the sphere and looking at the centre, as the baselines do.
+dropped, as for ours. Views are ordered by Held-Karp on Cartesian lengths around the sphere of
+radius sqrt(2) x the object's largest half-extent (their code's edge cost); the experiment joins
+them by the same straight segments and arcs (`path.straight_segments`) and takes images at the views
+alone, or, in the "-video" ablations, by our SLERP path with frames along it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
+from osvp_jax.path import avoided_radius
 from osvp_jax.pipeline import PlanContext
 from osvp_jax.planner import ViewPlan, order_plan, reachable_candidates, set_cover
 from osvp_jax.planner import visibility_matrix, with_initial_view
@@ -49,6 +52,11 @@ class BaselineConfig:
 def clipped_radius(radius: float, object_radius: float, clip: tuple[float, float]) -> float:
     """radius [m] clipped to [object_radius + clip[0], object_radius + clip[1]]."""
     return float(np.clip(radius, object_radius + clip[0], object_radius + clip[1]))
+
+
+def _planner_config(ctx: PlanContext):
+    """The planner settings the baselines order with: Cartesian edge costs around `avoided_radius`."""
+    return dataclasses.replace(ctx.config.planner, joint_weight=None, obstacle_radius=avoided_radius(ctx.prior.surface_points, ctx.prior.radius))
 
 
 def _sphere_candidates(ctx: PlanContext, n_views: int, radius: float):
@@ -79,7 +87,7 @@ def plan_dm_osvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
         messages.append(f"set cover ({cover.status}): {cover.message}")
     timings["set_cover"] = time.perf_counter() - t0
     messages.append(f"dm-osvp: {len(cands) - 1} of {config.dm_views} hemisphere views reachable at r = {radius:.3f} m")
-    return order_plan(cands, A, cover.selected, cover, ctx.prior, ctx.config.planner, timings, messages,
+    return order_plan(cands, A, cover.selected, cover, ctx.prior, _planner_config(ctx), timings, messages,
                       cover.status in ("time_limit", "greedy"))  # fmt: skip
 
 
@@ -100,7 +108,7 @@ def plan_ma_scvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
     cands, A = _sphere_candidates(ctx, config.ma_views, radius)
     timings["view_space"] = time.perf_counter() - t0
     if len(cands) < 2:
-        return order_plan(cands, A, [0], None, ctx.prior, ctx.config.planner, timings,
+        return order_plan(cands, A, [0], None, ctx.prior, _planner_config(ctx), timings,
                           ["ma-scvp: no reachable hemisphere view"], True)  # fmt: skip
     t0 = time.perf_counter()
     pts = ctx.prior.surface_points
@@ -121,7 +129,7 @@ def plan_ma_scvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
     timings["set_cover"] = time.perf_counter() - t0
     messages.append(f"ma-scvp: {len(cands) - 1} of {config.ma_views} hemisphere views reachable at r = {radius:.3f} m; "
                     f"next-best view {nbv} sees {gain[nbv]} unobserved prior points")  # fmt: skip
-    return order_plan(cands, A, cover.selected, cover, ctx.prior, ctx.config.planner, timings, messages,
+    return order_plan(cands, A, cover.selected, cover, ctx.prior, _planner_config(ctx), timings, messages,
                       cover.status in ("time_limit", "greedy"), first=(0, nbv))  # fmt: skip
 
 

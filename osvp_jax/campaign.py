@@ -61,8 +61,11 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 #: The metrics every trial reports (NaN when failed). Units: m, m, 1 (1 - cos), 1/m^2, m^2, m,
-#: fraction, m, count, s, s, m. clearance_m is the robot's least distance from the object (negative:
-#: it touched it); campaigns recorded before it existed read as NaN there.
+#: fraction, m, count, s, s, m, m, count, count, count. clearance_m is the robot's least distance from
+#: the object (negative: it touched it); max_abs_e_dist_m the largest |e_dist| over the executed
+#: poses; n_reconfigurations the initial path's IK branch switches; n_chunks_rejected the chunks that
+#: failed their check before execution; joint_limit_violations executed poses outside the limits.
+#: Campaigns recorded before a metric existed read as NaN there.
 METRIC_KEYS = (
     "path_length_m",
     "mde_m",
@@ -76,14 +79,22 @@ METRIC_KEYS = (
     "planning_s",
     "total_s",
     "d_star_m",
+    "max_abs_e_dist_m",
+    "n_reconfigurations",
+    "n_chunks_rejected",
+    "joint_limit_violations",
 )
 #: The columns of results.csv, in order.
 COLUMNS = ("object", "method", "seed", "status", *METRIC_KEYS, "reason")
-#: The methods of Table I: ours and the two baselines.
-VALID_METHODS = ("ours", "dm-osvp", "ma-scvp")
+#: The methods of Table I: ours and the two baselines (as their papers describe them: straight paths,
+#: images at the views), then the ablations: the paper's sliding window of 20, our initial path
+#: executed as planned, and the baselines joined by our SLERP path with video capture.
+VALID_METHODS = ("ours", "dm-osvp", "ma-scvp", "ours-paper", "ours-no-replan", "dm-osvp-video", "ma-scvp-video")
 STATUSES = ("ok", "failed")
 
-_DISPLAY = {"ours": "Ours", "dm-osvp": "DM-OSVP", "ma-scvp": "MA-SCVP"}
+_DISPLAY = {"ours": "Ours", "dm-osvp": "DM-OSVP", "ma-scvp": "MA-SCVP", "ours-paper": "Ours, paper's window (20)",
+            "ours-no-replan": "Ours without replanning", "dm-osvp-video": "DM-OSVP, our path and video",
+            "ma-scvp-video": "MA-SCVP, our path and video"}
 # Table I's columns (the paper prints CD's unit as m^-2; CD as defined is a mean squared distance, m^2).
 _TABLE_I = (
     ("path_length_m", "L̄ ± SD [m]"),
@@ -97,6 +108,11 @@ _FURTHER = (
     ("coverage", "coverage"),
     ("clearance_m", "clearance [m]"),
     ("n_contact", "in contact"),
+    ("share_far", "max abs(e_dist) > 5 cm"),
+    ("max_abs_e_dist_m", "max abs(e_dist) [m]"),
+    ("n_reconfigurations", "reconfigurations"),
+    ("n_chunks_rejected", "chunks rejected"),
+    ("joint_limit_violations", "limit violations"),
     ("n_views", "views"),
     ("planning_s", "planning [s]"),
     ("total_s", "total [s]"),
@@ -333,8 +349,22 @@ def _group(rows: Sequence[Mapping], method: str) -> dict:
         "n_failed": len(mine) - len(ok),
         "metrics": {k: _stats(_float(r[k]) for r in ok) for k in METRIC_KEYS},
         "n_contact": sum(_float(r["clearance_m"]) < 0 for r in ok),  # trials whose robot touched the object
+        # share of the ok trials (with the metric) whose camera was more than 5 cm off d* somewhere
+        "share_far": _share(_float(r["max_abs_e_dist_m"]) for r in ok),
         "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
     }
+
+
+FAR_E_DIST = 0.05  # [m] a trial whose max |e_dist| exceeds this counts in Table I's "share_far"
+
+
+def _share(values) -> str:
+    """"k / n (p%)" of the finite values above FAR_E_DIST; "–" without any."""
+    v = [x for x in values if math.isfinite(x)]
+    if not v:
+        return "–"
+    k = sum(x > FAR_E_DIST for x in v)
+    return f"{k} / {len(v)} ({100.0 * k / len(v):.0f}%)"
 
 
 def summarize(rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None) -> dict:

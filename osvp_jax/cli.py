@@ -167,7 +167,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     m = outcome.metrics
     print(f"{outcome.object} / {args.method} / seed {args.seed}: {m['n_views']} views, path {m['path_length_m']:.2f} m, "
           f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
-          f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, {m['total_s']:.0f} s")  # fmt: skip
+          f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, "
+          f"max |e_dist| {m['max_abs_e_dist_m'] * 1e3:.0f} mm, {m['n_reconfigurations']} reconfigurations, "
+          f"{m['total_s']:.0f} s")  # fmt: skip
+    if outcome.result.execution.stopped:
+        print(f"the robot {outcome.result.execution.stopped}")
     print(f"outputs in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())))
     return 0
 
@@ -265,7 +269,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--objects", default="toy_duck,mug,potted_plant", metavar="NAMES|DIR",
                        help="comma-separated object names, or a folder (its objects.json, else its mesh files)")  # fmt: skip
     bench.add_argument("--trials", type=int, default=3, metavar="N", help="initial views per object (default: 3)")
-    bench.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated (default: {','.join(METHODS)})")
+    bench.add_argument("--methods", default=",".join(METHODS[:3]),
+                       help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(METHODS[:3])}: Table I's "
+                            "main rows; the others are ablations)")  # fmt: skip
     bench.add_argument("--out", default="osvp_bench", metavar="DIR", help="output folder (default: osvp_bench)")
     bench.add_argument("--workers", type=int, default=1, metavar="N", help="trials run in parallel processes")
     bench.add_argument("--retry-failed", action="store_true", help="rerun the trials recorded as failed")

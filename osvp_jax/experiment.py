@@ -61,16 +61,28 @@ class TrialOutcome:
         return {"status": self.status, "reason": self.reason, **self.metrics}
 
 
-def _plan_fn(method: str):
-    if method == "ours":
-        return plan_ours, True
+def method_setup(method: str, config: PipelineConfig) -> tuple[Callable, bool, PipelineConfig]:
+    """(plan_fn, replan, pipeline config) of a method of METHODS: ours replans over a horizon; the
+    baselines plan their views and are joined by straight segments with images at the views alone
+    (their papers), or by our path with video capture (the "-video" ablations); "ours-paper" replans
+    with the paper's sliding window of 20; "ours-no-replan" executes the initial path as planned."""
     from osvp_jax import baselines
+    from osvp_jax.pipeline import ExecutionConfig
 
-    if method == "dm-osvp":
-        return baselines.plan_dm_osvp, False
-    if method == "ma-scvp":
-        return baselines.plan_ma_scvp, False
-    raise ValueError(f"unknown method {method!r}; choose one of {list(METHODS)}")
+    ex = config.execution
+    paper_ex = ExecutionConfig.paper(**{f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"})
+    table = {
+        "ours": (plan_ours, True, config),
+        "ours-paper": (plan_ours, True, dataclasses.replace(config, execution=paper_ex)),
+        "ours-no-replan": (plan_ours, False, config),
+        "dm-osvp": (baselines.plan_dm_osvp, False, dataclasses.replace(config, join="straight", capture="views")),
+        "ma-scvp": (baselines.plan_ma_scvp, False, dataclasses.replace(config, join="straight", capture="views")),
+        "dm-osvp-video": (baselines.plan_dm_osvp, False, config),
+        "ma-scvp-video": (baselines.plan_ma_scvp, False, config),
+    }
+    if method not in table:
+        raise ValueError(f"unknown method {method!r}; choose one of {list(METHODS)}")
+    return table[method]
 
 
 def initial_configuration(scene, robot, seed: int, config: TrialConfig, n_draws: int = 32) -> np.ndarray:
@@ -147,19 +159,27 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         "planning_s": float(result.timings["planning_s"]),
         "total_s": float(result.timings["total_s"]),
         "d_star_m": float(d_star),
+        "max_abs_e_dist_m": path["max_abs_e_dist_m"],
+        "n_reconfigurations": int(result.diagnostics.get("n_reconfigurations", -1)),
+        "n_chunks_rejected": int(result.execution.n_chunks_rejected),
+        "joint_limit_violations": path["joint_limit_violations"],
     }
 
 
 def path_metrics(q, T_world_cam, robot, gt: world.GroundTruth, d_star: float) -> dict:
     """The metrics of an executed path alone (joint path q (M, 7), its camera poses (M, 4, 4)): L, MDE,
-    MOE (Section V-A) and the robot's clearance from the object (NaN without the robot)."""
+    MOE (Section V-A), the largest |e_dist| [m], and the robot's clearance from the object and the
+    number of poses outside the joint limits (NaN without the robot)."""
     p = np.asarray(T_world_cam)[:, :3, 3]
-    clearance = math.nan
+    clearance = violations = math.nan
     if robot is not None:
         centers = np.asarray(robot.sphere_centers(jnp.asarray(q, robot.lower.dtype)))
         clearance = metrics.clearance(centers, robot.sphere_radii, gt.sdf)
+        violations = int((~np.asarray(robot.within_limits(np.asarray(q), 1e-6))).sum())
     return {"path_length_m": metrics.path_length(p), "mde_m": metrics.mde(p, gt.sdf, d_star),
-            "moe": metrics.moe(T_world_cam, gt.normals), "clearance_m": clearance}  # fmt: skip
+            "moe": metrics.moe(T_world_cam, gt.normals), "clearance_m": clearance,
+            "max_abs_e_dist_m": float(np.abs(metrics.distance_errors(p, gt.sdf, d_star)).max()),
+            "joint_limit_violations": violations}  # fmt: skip
 
 
 def remeasure_campaign(out_dir, config: TrialConfig = TrialConfig(), progress: bool = True) -> list[dict]:
@@ -211,7 +231,7 @@ def run_trial(
     object_world.ply, reconstruction.ply and the plots. Expected failures (an object that does not
     load or is out of reach, no prior, no path) give status 'failed' with the reason; the outputs
     written so far stay."""
-    plan_fn, replan = _plan_fn(method)
+    plan_fn, replan, pipeline_config = method_setup(method, config.pipeline)
     name = getattr(obj, "name", str(obj))
     out = None if out_dir is None else Path(out_dir)
     if out is not None:
@@ -224,7 +244,7 @@ def run_trial(
         q_start = initial_configuration(scene, robot, seed, config)
         w, h = config.pipeline.image
         camera = SimulatedCamera(scene, Intrinsics.realsense_d435(w, h), config.camera, seed)
-        result = run_pipeline(camera, robot, q_start, config.pipeline, jax.random.key(seed), method=method,
+        result = run_pipeline(camera, robot, q_start, pipeline_config, jax.random.key(seed), method=method,
                               plan_fn=plan_fn, replan=replan, progress=progress)  # fmt: skip
     except (ValueError, PerceptionError, PlanningError) as err:
         reason = f"{type(err).__name__}: {err}"
@@ -265,6 +285,7 @@ def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config:
     if meshes and result.reconstruction is not None:
         result.reconstruction.export(out / "reconstruction.ply")
     _write_json(out / "metrics.json", {**m, "status": "ok", "reason": "", "method": result.method,
+                                       "stopped": result.execution.stopped, "diagnostics": result.diagnostics,
                                        "timings_s": result.timings, "messages": list(result.messages)})  # fmt: skip
     if plots:
         write_plots(out, result, robot, gt, config)
@@ -291,6 +312,6 @@ def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfi
     ]
 
 
-__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "campaign_trial", "TrialConfig", "TrialOutcome", "compute_metrics",
+__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "method_setup", "campaign_trial", "TrialConfig", "TrialOutcome", "compute_metrics",
            "path_metrics", "remeasure_campaign",
            "initial_configuration", "nan_metrics", "run_trial", "write_outputs", "write_plots"]  # fmt: skip

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +16,7 @@ from conftest import shared_path
 
 from osvp_jax import losses
 from osvp_jax.frames import Intrinsics
-from osvp_jax.path import ConformConfig, InterpolationConfig, conform_to_standoff, densify, solve_joint_path
+from osvp_jax.path import InterpolationConfig, densify, solve_joint_path
 from osvp_jax.planner import (
     PlannerConfig,
     Prior,
@@ -194,63 +195,6 @@ def test_interpolation_radius_linear_and_endpoint_axes():
         densify(np.tile(np.eye(4), (2, 1, 1)), np.zeros(3))
 
 
-def test_conform_puts_the_path_on_the_standoff_of_a_box():
-    from osvp_jax.replan import analytic_sdf
-
-    c = np.array([0.55, 0.0, 0.1])
-    half = np.array([0.05, 0.08, 0.04])
-    phi = analytic_sdf.box(jnp.asarray(c, jnp.float32), jnp.asarray(half, jnp.float32))
-    d_star = 0.2
-    T = _views(c, [[0, 0, 1], [1, 0, 0.2], [0.2, 1, 0.6], [-0.5, 0.4, 0.3]], [0.24, 0.285, 0.273, 0.335])  # off d* by 0, 3, -2, 4 cm
-    before = densify(T, c, InterpolationConfig(spacing=0.01))
-    cfg = ConformConfig(blend_length=0.05)
-    path = conform_to_standoff(before, phi, c, d_star, cfg, min_z=0.2)
-    np.testing.assert_allclose(path.T_world_cam[path.view_index], T, atol=1e-12)  # the views are kept
-    _check_rotations(path.R_world_cam)
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(before.p_world, axis=0), axis=1))])
-    to_view = np.abs(cum[:, None] - cum[before.view_index][None]).min(axis=1)
-    far = (to_view > 3 * 0.04) & (path.p_world[:, 2] > 0.2 + 1e-6)  # beyond every view's blend
-    assert far.sum() > 20
-    p = path.p_world[far]
-    # on {phi = d*} (the box's exact distance, computed here from the clamped nearest point) ...
-    nearest = c + np.clip(p - c, -half, half)
-    dist = np.linalg.norm(p - nearest, axis=1)
-    np.testing.assert_allclose(dist, d_star, atol=1e-4)
-    # ... on the same ray from c as before, looking at the nearest surface point
-    u0 = (before.p_world[far] - c) / np.linalg.norm(before.p_world[far] - c, axis=1, keepdims=True)
-    np.testing.assert_allclose(np.cross(p - c, u0), 0.0, atol=1e-5)
-    np.testing.assert_allclose(path.R_world_cam[far, :, 2], (nearest - p) / dist[:, None], atol=1e-4)
-    assert (path.p_world[:, 2] >= np.minimum(0.2, before.p_world[:, 2]) - 1e-9).all()  # never moved below min_z
-    assert np.linalg.norm(np.diff(path.p_world, axis=0), axis=1).max() < 0.02  # continuous
-    assert (np.sum(path.quat_wxyz[1:] * path.quat_wxyz[:-1], axis=1) > 0.98).all()
-    with pytest.raises(ValueError, match="d_star"):
-        conform_to_standoff(before, phi, c, 0.0)
-
-
-# --- IK ------------------------------------------------------------------------------------------
-def test_ik_random_reachable_poses(robot):
-    rng = np.random.default_rng(7)
-    lo, hi = np.asarray(robot.lower), np.asarray(robot.upper)
-    Q = rng.uniform(lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo), (24, 7)).astype(np.float32)
-    T = np.asarray(robot.camera_pose(Q), np.float64)
-    seeds = ik.random_seeds(robot, jax.random.key(0), 16)
-    res = ik.solve_seeds(robot, T[:, :3, 3], T[:, :3, :3], seeds, np.zeros_like(Q), ik.IKWeights(), ik.IKConfig())
-    best, found = ik.pick_best(res)
-    assert found.all()
-    q = np.asarray(res.q)[np.arange(24), best]
-    T_sol = np.asarray(robot.camera_pose(q), np.float64)  # independent check by FK
-    assert np.linalg.norm(T_sol[:, :3, 3] - T[:, :3, 3], axis=1).max() <= 1e-3
-    rel = np.einsum("kji,kjl->kil", T_sol[:, :3, :3], T[:, :3, :3])
-    ang = np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1))
-    assert ang.max() <= 0.01
-    assert bool(robot.within_limits(q).all())
-    # new weights and tolerances are arrays: no recompilation
-    n_compiled = ik.solve_seeds._cache_size()
-    w2 = ik.IKWeights(position=5.0, orientation=4.0, limits=0.2, tol_position=2e-3)
-    ik.solve_seeds(robot, T[:, :3, 3], T[:, :3, :3], seeds, np.zeros_like(Q), w2, ik.IKConfig())
-    assert ik.solve_seeds._cache_size() == n_compiled
-
-
 def test_interpolation_nan_safe_at_equal_views(robot):
     from osvp_jax.path import interpolate_pose
 
@@ -404,3 +348,49 @@ def test_look_at_bridges_look_at_the_nearest_surface_point(robot):
     assert e_surface[2:half].max() < 0.01 and e_center[2:half].mean() > 0.03
     with pytest.raises(ValueError, match="surface_points"):
         look_at_bridges(robot, qb, orig, c, 0.0, surface_points=np.zeros((0, 3)))
+
+
+# --- the order chosen with the arm's IK solutions -------------------------------------------------
+@pytest.mark.parametrize("seed", range(4))
+def test_joint_aware_path_equals_brute_force(seed):
+    from osvp_jax.planner.ordering import joint_aware_path
+
+    rng = np.random.default_rng(seed)
+    n, S, w = 5, 3, 0.3
+    D = sphere_avoiding_distances(rng.normal(size=(n, 3)), np.zeros(3), 0.6)
+    Q = rng.uniform(-2.0, 2.0, (n, S, 7))
+    valid = rng.uniform(size=(n, S)) > 0.4
+    valid[:, 0] = True
+    order, sol, cost, exact = joint_aware_path(D, Q, valid, w)
+
+    def total(o, s):
+        return sum(D[o[k], o[k + 1]] + w * np.linalg.norm(Q[o[k], s[k]] - Q[o[k + 1], s[k + 1]]) for k in range(n - 1))
+
+    brute = min(total((0,) + p, (0,) + s) for p in itertools.permutations(range(1, n))
+                for s in itertools.product(range(S), repeat=n - 1)
+                if all(valid[v, j] for v, j in zip(p, s)))  # fmt: skip
+    assert exact and cost == pytest.approx(brute, rel=1e-12)
+    assert order[0] == 0 and sol[0] == 0 and sorted(order.tolist()) == list(range(n))
+    assert all(valid[order, sol]) and total(order, sol) == pytest.approx(cost, rel=1e-12)
+    # the heuristic (order first, then the solutions along it) is never better than the exact optimum
+    assert joint_aware_path(D, Q, valid, w, exact_max=1)[2] >= cost - 1e-12
+    # with one solution per view and no joint weight it is Held-Karp
+    assert joint_aware_path(D, Q[:, :1], valid[:, :1], 0.0)[2] == pytest.approx(held_karp(D)[1], rel=1e-12)
+
+
+def test_free_roll_path_ik_avoids_the_reconfigurations_of_a_recorded_segment(robot):
+    """Two consecutive views of the toy duck's plan (seed 0) where the IK with the views' roll imposed
+    switches branches three times; with the roll about the optical axis free it follows them."""
+    from osvp_jax.path import JointPathConfig, count_jumps
+    from osvp_jax.planner import IKConfig
+
+    case = np.load(Path(__file__).parent / "data" / "duck_segment_reconfigures.npz")
+    path = densify(case["T_views"], case["center"], InterpolationConfig(spacing=0.01))
+    q0 = case["q_start"]
+    fixed = JointPathConfig(ik=IKConfig(n_iters=20), retry_ik=IKConfig(n_iters=40))
+    jumps = lambda jp: count_jumps(np.concatenate([q0[None], jp.q]), 0.1)  # noqa: E731
+    before, after = solve_joint_path(robot, path, q0, fixed), solve_joint_path(robot, path, q0)
+    assert jumps(before) >= 2 and jumps(after) == 0 and after.ok  # 3 here; the count by XLA's CPU code
+    T = np.asarray(robot.camera_pose(after.q), np.float64)  # the poses are met: position and optical axis
+    assert np.linalg.norm(T[:, :3, 3] - path.p_world, axis=1).max() <= 1e-3
+    assert np.arccos(np.clip(np.sum(T[:, :3, 2] * path.R_world_cam[:, :, 2], axis=1), -1, 1)).max() <= 0.01

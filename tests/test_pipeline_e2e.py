@@ -46,6 +46,11 @@ def test_run_writes_every_output(sphere_runs):
     phi = np.linalg.norm(np.asarray(robot.sphere_centers(tr["q"]), np.float64) - c, axis=-1) - 0.06
     clearance = (phi - np.asarray(robot.sphere_radii)).min()
     assert m["clearance_m"] == pytest.approx(clearance, abs=1e-4) and clearance > 0.0
+    # the largest |e_dist| over the executed poses, against the analytic sphere's distance
+    e = np.linalg.norm(tr["T_world_cam"][:, :3, 3] - c, axis=1) - 0.06 - m["d_star_m"]
+    assert m["max_abs_e_dist_m"] == pytest.approx(np.abs(e).max(), abs=1e-4)
+    assert m["joint_limit_violations"] == 0 and bool(robot.within_limits(tr["q"], 1e-6).all())
+    assert m["n_chunks_rejected"] >= 0 and m["n_reconfigurations"] >= 0 and m["stopped"] == ""
 
 
 def test_bench_remeasure_recomputes_the_path_metrics(sphere_runs, tmp_path):

@@ -177,73 +177,25 @@ def test_configs_name_the_bad_field():
         BridgeConfig(look_weight=-1.0)
     with pytest.raises(ValueError, match="n_steps"):
         BridgeConfig(n_steps=0)
-    with pytest.raises(ValueError, match="bridge_target"):
-        PipelineConfig(bridge_target="nearest")
+    with pytest.raises(ValueError, match="join"):
+        PipelineConfig(join="spline")
+    with pytest.raises(ValueError, match="capture"):
+        PipelineConfig(capture="sometimes")
     from osvp_jax.pipeline import ExecutionConfig
 
-    with pytest.raises(ValueError, match="extra_rounds"):
-        ExecutionConfig(extra_rounds=-1)
-    with pytest.raises(ValueError, match="max_joint_step"):
-        ExecutionConfig(max_joint_step=0.0)
-    for name in ("max_camera_step", "interpolation_step", "pose_spacing"):
+    with pytest.raises(ValueError, match="safety_rounds"):
+        ExecutionConfig(safety_rounds=-1)
+    with pytest.raises(ValueError, match="max_waypoint_step"):
+        ExecutionConfig(max_waypoint_step=0.0)
+    assert ExecutionConfig.paper().replan.window == 20 and ExecutionConfig().replan.window > 20
+    for name in ("interpolation_step", "pose_spacing"):
         with pytest.raises(ValueError, match=name):
             ExecutionConfig(**{name: -0.01})
         assert getattr(ExecutionConfig(**{name: None}), name) is None
 
 
-def test_a_window_update_may_not_make_a_joint_jump(robot):
-    from osvp_jax.pipeline import ExecutionConfig
-    from osvp_jax.pipeline.execute import _smooth_enough
-
-    q_old = np.asarray(robot.home, np.float64) + np.linspace(0.0, 0.2, 30)[:, None] * np.ones(7)  # 0.007 rad steps
-    q_new = q_old.copy()
-    q_new[12:, 6] += 0.3  # the last joint turns the camera about its axis: camera steps unchanged, a 0.3 rad jump
-    assert _smooth_enough(robot, q_old, q_old, 10, 10, ExecutionConfig(max_joint_step=0.1))  # no update: smooth
-    assert not _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_joint_step=0.1))
-    assert _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_joint_step=0.35))  # within the limit
-
-
 def _camera_steps(robot, q):
     return np.linalg.norm(np.diff(np.asarray(robot.camera_pose(q))[:, :3, 3], axis=0), axis=1)
-
-
-def test_a_window_update_may_not_ratchet_a_camera_step_past_the_bound(robot):
-    from osvp_jax.pipeline import ExecutionConfig
-    from osvp_jax.pipeline.execute import _smooth_enough
-
-    q_old = np.asarray(robot.home, np.float64) + np.linspace(0.0, 1.2, 30)[:, None] * np.eye(7)[0]  # base turns
-    q_new = q_old.copy()
-    q_new[12:, 0] += 0.05  # the rest of the path swings on: one longer step into waypoint 12
-    s_old, s_new = _camera_steps(robot, q_old), _camera_steps(robot, q_new)
-    assert 0.012 < s_old.max() < 0.02 and 0.03 < s_new.max() < 3.0 * s_old.max()  # the case: growth allows it
-    assert _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_camera_step=None))
-    assert not _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_camera_step=0.03))
-    assert _smooth_enough(robot, q_old, q_new, 10, 10, ExecutionConfig(max_camera_step=s_new.max() + 1e-4))
-    # a step already that long may stay (the update moves other waypoints only)
-    q_later = q_new.copy()
-    q_later[20:, 1] += 0.002
-    assert _smooth_enough(robot, q_new, q_later, 10, 10, ExecutionConfig(max_camera_step=0.03))
-
-
-def test_a_large_window_update_is_ramped_in_and_out_under_the_step_bound(robot):
-    from osvp_jax.pipeline import ExecutionConfig
-    from osvp_jax.pipeline.execute import _ramped_update, _smooth_enough
-
-    config = ExecutionConfig(max_camera_step=0.03)
-    q_old = np.asarray(robot.home, np.float64) + np.linspace(0.0, 0.6, 40)[:, None] * np.eye(7)[0]
-    q_new = q_old.copy()
-    q_new[10:30, 1] += 0.3  # the whole window [10, 30) leans forward: ~15 cm steps in and out of it
-    assert _camera_steps(robot, q_new).max() > 0.1 and not _smooth_enough(robot, q_old, q_new, 10, 20, config)
-    q_ramp = _ramped_update(robot, q_old, q_new, 10, 20, config)
-    assert q_ramp is not None and _smooth_enough(robot, q_old, q_ramp, 10, 20, config)
-    assert _camera_steps(robot, q_ramp).max() <= 0.03 + 1e-6
-    np.testing.assert_array_equal(q_ramp[:10], q_old[:10])  # outside the window nothing moves
-    np.testing.assert_array_equal(q_ramp[30:], q_old[30:])
-    fraction = (q_ramp[10:30, 1] - q_old[10:30, 1]) / 0.3
-    assert np.all(np.diff(fraction[:10]) >= -1e-12) and np.all(np.diff(fraction[10:]) <= 1e-12)  # in, then out
-    assert fraction.max() == pytest.approx(1.0)  # the middle of the window takes the whole update
-    assert fraction[0] < 0.25 and fraction[-1] < 0.25
-    assert _ramped_update(robot, q_old, q_new, 10, 20, ExecutionConfig(max_camera_step=None)) is None
 
 
 def test_joint_line_passes_through_the_joint_space_line_in_short_steps():
@@ -326,3 +278,95 @@ def test_execution_moves_through_a_long_step_and_measures_it(robot):
     assert set(ex.frame_index) <= set(range(1, 12))
     waypoints_only = run(None)
     assert len(waypoints_only.q) == 12 and waypoints_only.n_frames < ex.n_frames
+
+
+def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
+    """A path that sweeps the hand through a 6 cm ball: the executor checks each chunk before it runs
+    (its predicted clearance from the surface estimate, here the ball's points), replans one that
+    fails with the collision terms raised, and stops the robot before a chunk it cannot fix."""
+    from osvp_jax.pipeline import ExecutionConfig
+    from osvp_jax.pipeline.execute import check_chunk, execute_path
+    from osvp_jax.replan import EnergyConfig, ReplanConfig
+
+    q = np.asarray(robot.home, np.float64) + np.linspace(0.0, 1.2, 40)[:, None] * np.eye(7)[0]  # the base turns
+    last = int(np.argmax(robot.sphere_link))  # a sphere of the hand: the ball sits on it at waypoint 30
+    center, radius = np.asarray(robot.sphere_centers(q[30]))[last], 0.06
+    pts, nrm = _sphere_points(center, radius, 800)
+    cfg = ExecutionConfig(replan=ReplanConfig(window=10, stride=5, iters_per_window=5,
+                                              energy=EnergyConfig(sphere_queries=16, normal_gradient=False)),
+                          safety_rounds=1)  # fmt: skip
+    sdf = analytic_sdf.sphere(center, radius)
+    # the check itself: the chunk through the ball fails, one far from it passes
+    assert "collision sphere" in check_chunk(robot, q[25], q[26:35], q[26:35], sdf, 0.0, cfg)
+    assert check_chunk(robot, q[0], q[1:5], q[1:5], sdf, 0.0, cfg) == ""
+    assert "outside its limits" in check_chunk(robot, q[0], q[1:5], q[1:5] + [0, 0, 0, 5.0, 0, 0, 0], sdf, 0.0, cfg)
+    assert "joint step" in check_chunk(robot, q[0], q[1:5] + 0.5, q[1:5] + 0.5, sdf, 0.0, cfg)
+
+    def capture(q_i, time):
+        T = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
+        return Frame(np.zeros((2, 2), np.float32), Intrinsics(1.0, 1.0, 1.0, 1.0, 2, 2), T, time)
+
+    region_map = _NoMap(center)
+    observed = ObservedPoints(region_map.region, PerceptionConfig())
+    ex = execute_path(q, robot, capture, region_map, observed, (pts, nrm), cfg, d_star=0.25, replan=True)
+    assert ex.stopped.startswith("stopped before waypoint") and ex.n_chunks_rejected >= 1
+    assert len(ex.q) < len(q)  # the path so far
+    clearance = np.asarray(sdf(jnp.asarray(robot.sphere_centers(ex.q)).reshape(-1, 3))).reshape(len(ex.q), -1)
+    assert (clearance - np.asarray(robot.sphere_radii)).min() > 0.0  # nothing executed touches the ball
+
+
+class _RevealedSurface:
+    """ObservedPoints' interface: nothing observed until the first frame, then a sphere's surface."""
+
+    def __init__(self, points, normals):
+        self.seen, self.pts, self.nrm = False, points, normals
+
+    def add(self, frame):
+        self.seen = True
+        return 1
+
+    def points(self):
+        return self.pts if self.seen else np.zeros((0, 3))
+
+    def normals(self):
+        return self.nrm if self.seen else np.zeros((0, 3))
+
+
+class _AllUsed(_NoMap):
+    def update(self, frame):
+        from osvp_jax.sdf.maps import UpdateInfo
+
+        return UpdateInfo._make([True] + [None] * (len(UpdateInfo._fields) - 1))
+
+
+def test_replanning_over_a_horizon_corrects_the_path_ahead_before_the_camera_gets_there(robot):
+    """The camera sweeps past a ball that the prior puts 13 cm too small: the first frame shows the
+    real surface, 13 cm inside d* along most of the path. A sliding window of 20 (the paper's) starts
+    on a waypoint two chunks before it is executed, too late for steps of bounded size; a horizon of
+    60 starts six chunks before and has the waypoints at d* when the camera reaches them."""
+    from osvp_jax.pipeline import ExecutionConfig
+    from osvp_jax.pipeline.execute import execute_path
+    from osvp_jax.replan import EnergyConfig, ReplanConfig
+
+    q = np.asarray(robot.home, np.float64) + np.linspace(-0.4, 0.4, 80)[:, None] * np.eye(7)[0]
+    T = np.asarray(robot.camera_pose(q[40]))
+    center = T[:3, 3] + 0.30 * T[:3, 2]  # the prior's ball (r = 5 cm) is at d* = 25 cm from the middle pose
+    prior = _sphere_points(center, 0.05, 1500)
+    real = _sphere_points(center, 0.18, 1500, seed=1)
+
+    def capture(q_i, time):
+        T_i = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
+        return Frame(np.zeros((2, 2), np.float32), Intrinsics(1.0, 1.0, 1.0, 1.0, 2, 2), T_i, time)
+
+    def run(window):
+        rc = ReplanConfig(window=window, stride=10, iters_per_window=40,
+                          energy=EnergyConfig(sphere_queries=8, normal_gradient=False))  # fmt: skip
+        cfg = ExecutionConfig(replan=rc, surface_size=2048, max_gradient_norm=3.0)
+        region_map = _AllUsed(center)
+        ex = execute_path(q, robot, capture, region_map, _RevealedSurface(*real), prior, cfg, d_star=0.25)
+        assert not ex.stopped
+        return np.abs(ex.e_dist_model)  # per waypoint, predicted when it was executed
+
+    ahead = slice(40, 80)  # the waypoints 4 chunks or more after the first frame
+    e_window, e_horizon = run(20)[ahead], run(60)[ahead]
+    assert e_horizon.max() < 0.005 < 0.01 < e_window.mean()  # measured: 0.0 mm; 20-30 mm per chunk

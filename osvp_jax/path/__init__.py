@@ -6,20 +6,21 @@ into dense, evenly spaced poses and RelaxedIK-style IK to the joint-space initia
 """
 
 from osvp_jax.path.bridge import BridgeConfig, look_at_bridges
-from osvp_jax.path.conform import ConformConfig, conform_to_standoff
 from osvp_jax.path.interpolate import InterpolationConfig, PosePath, densify, interpolate_batch, interpolate_pose
 from osvp_jax.path.interpolate import quaternions_wxyz
-from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, false_runs, solve_joint_path
+from osvp_jax.path.straight import around_sphere, avoided_radius, straight_segments
+from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, count_jumps, false_runs, solve_joint_path
 
 __all__ = [
     "BridgeConfig",
-    "ConformConfig",
+    "around_sphere",
+    "avoided_radius",
     "InterpolationConfig",
     "JointPath",
     "JointPathConfig",
     "PosePath",
     "bridge_jumps",
-    "conform_to_standoff",
+    "count_jumps",
     "densify",
     "false_runs",
     "interpolate_batch",
@@ -27,4 +28,5 @@ __all__ = [
     "look_at_bridges",
     "quaternions_wxyz",
     "solve_joint_path",
+    "straight_segments",
 ]

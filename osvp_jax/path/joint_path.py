@@ -27,8 +27,9 @@ from osvp_jax.planner import ik as ik_core
 class JointPathConfig:
     """Static settings of the path IK."""
 
-    ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=20)  # per warm-started waypoint
-    retry_ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=40)  # for the multi-seed retries
+    # the roll about the optical axis is free (a view fixes position and axis: 5 constraints on 7 joints)
+    ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=20, free_roll=True)  # per warm-started waypoint
+    retry_ik: ik_core.IKConfig = ik_core.IKConfig(n_iters=40, free_roll=True)  # for the multi-seed retries
     n_retry_seeds: int = 24
     branch_choice: bool = True  # pick each waypoint's IK branch by dynamic programming (see select_branches)
     n_branch_seeds: int = 16  # random seeds per waypoint for the branch choice (plus the views' solutions)
@@ -71,8 +72,11 @@ def solve_joint_path(
     config: JointPathConfig = JointPathConfig(),
     weights: ik_core.IKWeights | None = None,
     q_hints=None,
+    q_views=None,
 ) -> JointPath:
-    """IK along the dense poses from q_start (7,) [rad]; q_hints (H, 7) are extra retry seeds."""
+    """IK along the dense poses from q_start (7,) [rad]; q_hints (H, 7) are extra retry seeds; q_views
+    (n_views, 7) the views' chosen IK solutions (at path.view_index): each pose is also solved from
+    the joint-space interpolation between its segment's two, a seed in the branch the order chose."""
     weights = weights if weights is not None else ik_core.IKWeights(smoothness=0.01)
     dtype = robot.lower.dtype
     K = len(path)
@@ -131,7 +135,8 @@ def solve_joint_path(
             k = int(np.flatnonzero(rok[r])[j])
             q[i], pos[i], rot[i], good[i] = rq[r, k], float(res.position_error[r, k]), float(res.rotation_error[r, k]), True
     if config.branch_choice:
-        q, pos, rot, good = select_branches(robot, path, q_start, q, pos, rot, good, hints, config, retry_weights)
+        own = None if q_views is None else view_interpolated_seeds(path, q_views)
+        q, pos, rot, good = select_branches(robot, path, q_start, q, pos, rot, good, hints, config, retry_weights, own)
     step = jumps(q)
     success = good & (step <= config.max_joint_step)
     n_fail = int((~success).sum())
@@ -143,7 +148,18 @@ def solve_joint_path(
                      max_joint_step=float(step.max()), message=msg)
 
 
-def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: JointPathConfig, weights):
+def view_interpolated_seeds(path: PosePath, q_views) -> np.ndarray:
+    """Per pose, (1 - t) q_a + t q_b with q_a, q_b the solutions of its segment's views; (K, 7)."""
+    q_views = np.asarray(q_views, np.float64)
+    if len(q_views) != len(path.view_index):
+        raise ValueError(f"q_views must have one row per view ({len(path.view_index)}), got {q_views.shape}")
+    seg = np.minimum(path.segment, len(q_views) - 2) if len(q_views) > 1 else np.zeros(len(path), int)
+    b = np.minimum(seg + 1, len(q_views) - 1)
+    t = path.t[:, None]
+    return (1.0 - t) * q_views[seg] + t * q_views[b]
+
+
+def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: JointPathConfig, weights, own=None):
     """Re-choose every waypoint's IK solution among several branches so that the whole path jumps least.
 
     Each pose is solved from the views' own solutions and `n_branch_seeds` random seeds at once
@@ -152,7 +168,7 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
     sum_i ||q_i - q_{i-1}||^2 + 100 [max_j |q_ij - q_{i-1,j}| > max_joint_step] + 50 e_pos,i + 5 e_rot,i
     ([m], [rad]) from q_start: a branch that runs into a joint limit later is avoided early, and a pose
     missed by a few millimetres is preferred to a reconfiguration (a jump the robot would make by a
-    large detour)."""
+    large detour). own (K, 7): one more seed per pose (its own, e.g. `view_interpolated_seeds`)."""
     K = len(q)
     dtype = robot.lower.dtype
     rand = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed + 1), config.n_branch_seeds), np.float64)
@@ -165,6 +181,13 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
     cok = np.concatenate([good[:, None], np.asarray(res.success)[:K]], axis=1)
     cpos = np.concatenate([pos[:, None], np.asarray(res.position_error, np.float64)[:K]], axis=1)
     crot = np.concatenate([rot[:, None], np.asarray(res.rotation_error, np.float64)[:K]], axis=1)
+    if own is not None:
+        r1 = ik_core.solve(robot, jnp.asarray(padk(path.p_world), dtype), jnp.asarray(padk(path.R_world_cam), dtype),
+                           jnp.asarray(padk(own), dtype), jnp.zeros((m, robot.n_dof), dtype), weights, config.retry_ik)  # fmt: skip
+        cq = np.concatenate([cq, np.asarray(r1.q, np.float64)[:K, None]], axis=1)
+        cok = np.concatenate([cok, np.asarray(r1.success)[:K, None]], axis=1)
+        cpos = np.concatenate([cpos, np.asarray(r1.position_error, np.float64)[:K, None]], axis=1)
+        crot = np.concatenate([crot, np.asarray(r1.rotation_error, np.float64)[:K, None]], axis=1)
 
     def pair(a, b):  # (Ca, n), (Cb, n) -> (Ca, Cb)
         d = b[None] - a[:, None]
@@ -191,6 +214,12 @@ def false_runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
 
 
+def count_jumps(q: np.ndarray, max_step: float) -> int:
+    """Steps of q (K, n) [rad] larger than max_step in some joint: reconfigurations the path must bridge."""
+    q = np.asarray(q, np.float64)
+    return int((np.abs(np.diff(q, axis=0)).max(axis=1) > max_step).sum()) if len(q) > 1 else 0
+
+
 def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Insert configurations interpolated linearly in joint space wherever consecutive waypoints of
     q (K, n) [rad] differ by more than max_step in some joint, so that the robot's motion through a
@@ -213,4 +242,5 @@ def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.n
     return np.concatenate(out), np.asarray(orig)
 
 
-__all__ = ["JointPath", "JointPathConfig", "bridge_jumps", "false_runs", "solve_joint_path"]
+__all__ = ["JointPath", "JointPathConfig", "bridge_jumps", "count_jumps", "false_runs", "solve_joint_path",
+           "view_interpolated_seeds"]

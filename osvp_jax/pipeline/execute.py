@@ -1,15 +1,21 @@
 """Windowed execution with online replanning (Sec. IV-D, the loop of Fig. 2).
 
 The camera moves along the joint path chunk by chunk (`replan.stride` waypoints). Before a chunk is
-executed, the window of `replan.window` waypoints that starts at it is optimized for
+executed, the horizon of `replan.window` waypoints that starts at it is optimized for
 `replan.iters_per_window` steps against the current SDF (the blend of M_c and M_p of
-`osvp_jax.pipeline.blend`); executed waypoints lie before the window and stay fixed, so the path
-stays continuous, and an update may not make a camera step longer than `max_camera_step`. The robot
-moves from waypoint to waypoint along the joint-space line; the poses it passes through on a long
-step are executed poses too (`interpolation_step`, `pose_spacing`). While a chunk is executed,
-frames are captured (every `capture_spacing` metres or `capture_angle` radians) and update M_c and
-the observed points. `replan=False` runs the same loop
-without optimizing (the baselines).
+`osvp_jax.pipeline.blend`); executed waypoints lie before it and stay fixed, so the path stays
+continuous. With a horizon several chunks long (the default), a waypoint is optimized at every
+chunk from when it enters the horizon until it is executed, so a correction found at the first
+sight of a surface is spread over the waypoints before the camera gets there; the paper's sliding
+window of 20 is `ExecutionConfig.paper()`. Each chunk is checked before it runs (`check_chunk`:
+joint limits, continuity, predicted clearance from the map and the table); one that fails is
+replanned with the collision terms raised, and if it still fails the robot stops. The robot moves
+from waypoint to waypoint along the joint-space line; the poses it passes through on a long step
+are executed poses too (`interpolation_step`, `pose_spacing`), timed at the camera speed or slower
+where a joint would exceed its velocity limit. While a chunk is executed, frames are captured
+(every `capture_spacing` metres or `capture_angle` radians) and update M_c and the observed points.
+`replan=False` runs the same loop without optimizing or checking (the baselines);
+`capture_at` takes frames at given waypoints only (the baselines' images at their views).
 
 The world is read only through `capture(q, time) -> Frame`: a simulator or a real camera.
 """
@@ -23,9 +29,11 @@ import time
 import warnings
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from kinematics import fk
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
 from osvp_jax.pipeline.blend import current_surface, surface_sdf
@@ -45,7 +53,8 @@ class Execution:
     start); the path as planned before any optimization q_initial (N, 7);
     the frames' waypoint indices (the waypoint being moved to), poses and times; the errors the
     planner's own SDF predicted per waypoint (N,) (e_dist [m], e_orient) at the last replanning before
-    it; timings [s] and messages."""
+    it; n_chunks_rejected: chunks that failed the check before execution (`check_chunk`) at least once;
+    stopped: why the robot stopped before the path's end ("" if it did not); timings [s] and messages."""
 
     q: np.ndarray
     T_world_cam: np.ndarray
@@ -58,6 +67,8 @@ class Execution:
     e_orient_model: np.ndarray
     timings: dict
     messages: tuple[str, ...]
+    n_chunks_rejected: int = 0
+    stopped: str = ""
 
     @property
     def n_frames(self) -> int:
@@ -76,63 +87,6 @@ def padded_length(n: int, window: int, stride: int) -> int:
     last_start = ((n - 1) // stride) * stride
     need = max(last_start + window, n)
     return -(-need // 256) * 256
-
-
-def _smooth_enough(robot, q_old, q_new, start: int, window: int, config: ExecutionConfig) -> bool:
-    """True if no camera step of the window (and into it from the waypoint before) after the update is
-    longer than `max_step_growth` x the longest step there before it (and 1 cm), nor longer than both
-    `max_camera_step` and its own length before; and no joint step is larger than `max_joint_step`
-    [rad] (None: any) or the largest one there before it."""
-    lo, hi = max(start - 1, 0), min(start + window + 1, len(q_old))
-    step = lambda q: np.linalg.norm(np.diff(np.asarray(robot.camera_pose(q[lo:hi]))[:, :3, 3], axis=0), axis=1)  # noqa: E731
-    dq = lambda q: np.abs(np.diff(q[lo:hi], axis=0)).max()  # noqa: E731
-    s_old, s_new = step(q_old), step(q_new)
-    ok = s_new.max() <= config.max_step_growth * max(s_old.max(), 0.01)
-    if config.max_camera_step is not None:
-        ok &= bool(np.all(s_new <= np.maximum(config.max_camera_step, s_old) + 1e-9))
-    if config.max_joint_step is not None:
-        ok &= dq(q_new) <= max(config.max_joint_step, dq(q_old))
-    return bool(ok)
-
-
-RAMP_LEVELS = 17
-
-
-def _ramped_update(robot, q_old, q_new, start: int, window: int, config: ExecutionConfig) -> np.ndarray | None:
-    """The window's update applied per waypoint in part, ramping in from the fixed waypoint before the
-    window and out to the one after it, so that no camera step is longer than both `max_camera_step`
-    and its own length before: a correction too large for one step is spread over the waypoints next
-    to the ends (the transition the robot would make anyway) instead of being scaled down everywhere.
-    Each waypoint takes the largest fraction k / 16 that the steps from its neighbours allow, greedily
-    from both ends; None if the result is still not smooth enough (or no cap is set)."""
-    if config.max_camera_step is None:
-        return None
-    lo, hi = max(start - 1, 0), min(start + window + 1, len(q_old))
-    fractions = np.linspace(1.0, 0.0, RAMP_LEVELS)  # sixteenths: a ramp climbs a large update in small steps
-    delta = q_new[lo:hi] - q_old[lo:hi]
-    cand = q_old[lo:hi][None] + fractions[:, None, None] * delta[None]  # (F, m, 7)
-    F, m = cand.shape[:2]
-    p = _camera_poses(robot, cand.reshape(F * m, -1))[:, :3, 3].reshape(F, m, 3)
-    p_old = p[-1]  # fraction 0: the path before the update
-    s_old = np.linalg.norm(np.diff(p_old, axis=0), axis=1)
-    limit = np.maximum(config.max_camera_step, s_old)  # limit[j]: the step from waypoint j to j + 1
-    moves = np.abs(delta).max(1) > 0
-    pick = np.where(moves, 0, F - 1)  # index into fractions, per waypoint; only ever lowered
-    for _ in range(4):  # forward from the start, backward from the end, until no step is too long
-        before = pick.copy()
-        for order in (range(1, m), range(m - 2, -1, -1)):
-            for j in order:
-                i = j - 1 if order.step == 1 else j + 1
-                if not moves[j]:
-                    continue
-                ok = np.linalg.norm(p[:, j] - p[pick[i], i], axis=1) <= limit[min(i, j)] + 1e-9
-                ok &= np.arange(F) >= pick[j]
-                pick[j] = int(np.argmax(ok)) if ok.any() else F - 1
-        if np.array_equal(pick, before):
-            break
-    q_try = q_old.copy()
-    q_try[lo:hi] = cand[pick, np.arange(m)]
-    return q_try if _smooth_enough(robot, q_old, q_try, start, window, config) else None
 
 
 def joint_line(q_from: np.ndarray, q_to: np.ndarray, max_step: float | None) -> np.ndarray:
@@ -191,58 +145,83 @@ def _camera_poses(robot, q: np.ndarray) -> np.ndarray:
     return np.asarray(robot.camera_pose(q_pad), np.float64)[:k]
 
 
+@functools.partial(jax.jit, static_argnames="skip")
+def _sphere_clearances(robot, q, sdf, table_height, skip: tuple[int, ...]):
+    """Per pose of q (k, 7): the least phi(c) - r over the collision spheres (the object, by `sdf`) and
+    the least c_z - r - h over the spheres not on links `skip` (the table plane z = h) [m]; (k,), (k,)."""
+    c = jax.vmap(fk.sphere_centers, (None, 0))(robot, q)  # (k, S, 3)
+    r = robot.sphere_radii
+    phi = sdf(c.reshape(-1, 3)).reshape(c.shape[:2]) - r
+    keep = jnp.asarray([link not in skip for link in robot.sphere_link])
+    table = jnp.where(keep, c[..., 2] - r - table_height, jnp.inf)
+    return phi.min(axis=1), table.min(axis=1)
+
+
+def check_chunk(robot, q_from: np.ndarray, q_waypoints: np.ndarray, q_through: np.ndarray, sdf, table_height: float,
+                config: ExecutionConfig) -> str:  # fmt: skip
+    """Why the chunk may not be executed ("" if it may): q_from (7,) where the robot is, q_waypoints
+    (k, 7) the chunk's waypoints, q_through (m, 7) every pose the robot passes through on the way.
+    Checks the joint limits, continuity (no step between waypoints over `max_waypoint_step` in a
+    joint) and the predicted clearance of every collision sphere from the current surface estimate
+    `sdf` and the table (link0 excepted) of at least `safety_margin` [m]. Joint velocities are kept
+    within Franka's limits by the timing (`step_time`), not checked here."""
+    lo, hi = np.asarray(robot.lower, np.float64), np.asarray(robot.upper, np.float64)
+    out = (q_through < lo - 1e-6) | (q_through > hi + 1e-6)
+    if out.any():
+        i, j = (int(x) for x in np.argwhere(out)[0])
+        return f"joint {j + 1} at {q_through[i, j]:.3f} rad is outside its limits [{lo[j]:.3f}, {hi[j]:.3f}]"
+    step = np.abs(np.diff(np.concatenate([q_from[None], q_waypoints]), axis=0)).max(axis=1)
+    if step.size and step.max() > config.max_waypoint_step:
+        return f"a joint step of {step.max():.2f} rad between two waypoints (> {config.max_waypoint_step} rad)"
+    k = len(q_through)
+    q_pad = np.concatenate([q_through, np.repeat(q_through[-1:], -k % 32, axis=0)])
+    obj, tab = (np.asarray(x)[:k] for x in _sphere_clearances(robot, jnp.asarray(q_pad, robot.lower.dtype), sdf,
+                                                              table_height, (0,)))  # fmt: skip
+    if obj.min() < config.safety_margin:
+        return f"a collision sphere {obj.min() * 1e3:.1f} mm from the surface estimate (< {config.safety_margin * 1e3:.0f} mm)"
+    if tab.min() < config.safety_margin:
+        return f"a collision sphere {tab.min() * 1e3:.1f} mm above the table (< {config.safety_margin * 1e3:.0f} mm)"
+    return ""
+
+
+def _check(robot, q_work, steps, lo: int, stop: int, sdf, table_height: float, config: ExecutionConfig) -> str:
+    """`check_chunk` of the chunk [lo, stop) of q_work as the robot moves through it (`steps`)."""
+    if not steps:
+        return ""
+    return check_chunk(robot, q_work[lo - 1], q_work[lo:stop], np.asarray([q for _, q in steps]), sdf, table_height,
+                       config)  # fmt: skip
+
+
+def step_time(dq: np.ndarray, travel: float, speed: float, velocity_limit: np.ndarray) -> float:
+    """Duration [s] of a joint step dq (7,) [rad] whose camera travel is `travel` [m]: the camera moves
+    at `speed` [m/s] unless a joint would exceed its velocity limit [rad/s], then that joint sets it."""
+    return max(travel / speed, float(np.max(np.abs(dq) / velocity_limit)))
+
+
 def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, stop: int, config: ExecutionConfig,
+def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, n: int, config: ExecutionConfig,
                   d_star: float, counts: collections.Counter):  # fmt: skip
-    """Optimize the window at `start` before the chunk [start, stop) is executed: rounds of
-    `iters_per_window` steps, each applied in full or in part (backtracking), while the chunk is still
-    predicted off d* or the normal; returns (state, q_work, (e_dist, e_orient)), the last two the
-    predicted errors along the whole path after the update. `counts` tallies what happened."""
+    """Optimize the horizon at `start` (the `replan.window` waypoints from the chunk about to be
+    executed on) for `iters_per_window` steps against the current map; executed waypoints stay as
+    they are (n: the path's length before padding). Returns (state, q_work, (e_dist, e_orient)),
+    the last two the predicted errors along the whole path after the update."""
     rc = config.replan
-    errors = None
-    for round_ in range(1 + config.extra_rounds):
-        state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(k * rc.iters_per_window,
-                               jnp.int32), start=jnp.asarray(start, jnp.int32))  # fmt: skip
-        try:
-            state = rp.run(state, sdf, robot, params, rc.iters_per_window)
-        except ValueError:
-            counts["rejected"] += 1  # a non-finite step was not applied; the path keeps its last finite values
-            state = state._replace(n_rejected=state.n_rejected * 0)
-        q_new = np.asarray(state.q, np.float64)
-        q_new[: max(start, 1)] = q_work[: max(start, 1)]  # executed waypoints (and the start) never move
-        # the whole update if no camera step or joint jumps; else ramped in and out (a correction larger
-        # than max_camera_step spread over the window's ends); else backtracking: the largest fraction
-        # of the update that is smooth (all or nothing would leave a rejected window off d*, and then
-        # every later window's pull back from it would jump too)
-        if _smooth_enough(robot, q_work, q_new, start, rc.window, config):
-            q_work = q_new
-        elif (q_ramp := _ramped_update(robot, q_work, q_new, start, rc.window, config)) is not None:
-            q_work = q_ramp
-            counts["ramped"] += 1
-        else:
-            for fraction in (f for f in config.update_fractions if f < 1.0):
-                q_try = q_work + fraction * (q_new - q_work)
-                if _smooth_enough(robot, q_work, q_try, start, rc.window, config):
-                    q_work = q_try
-                    counts["partial"] += 1
-                    break
-            else:
-                counts["unsmooth"] += 1  # even the smallest fraction would make the camera jump: keep the path
-                break
-        # another round while the chunk about to be executed is still far off (its waypoints are final
-        # once executed): large corrections take more than one round's steps
-        errors = tuple(np.asarray(x) for x in rp.errors(q_work, sdf, robot, d_star))
-        ed, eo = (x[start:stop] for x in errors)
-        if not (np.abs(ed).max() > config.retry_dist or eo.max() > config.retry_orient):
-            break
-        counts["extra"] += round_ < config.extra_rounds
-    if errors is None:  # the first round was not applied: q_work is unchanged
-        errors = tuple(np.asarray(x) for x in rp.errors(q_work, sdf, robot, d_star))
-    return state, q_work, errors
+    state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(k * rc.iters_per_window,
+                           jnp.int32), start=jnp.asarray(start, jnp.int32))  # fmt: skip
+    try:
+        state = rp.run(state, sdf, robot, params, rc.iters_per_window)
+    except ValueError:
+        counts["rejected"] += 1  # a non-finite step was not applied; the path keeps its last finite values
+        state = state._replace(n_rejected=state.n_rejected * 0)
+    q_new = np.asarray(state.q, np.float64)
+    q_new[: max(start, 1)] = q_work[: max(start, 1)]  # executed waypoints (and the start) never move
+    q_new[n:] = q_new[n - 1]  # the padding follows the path's end, so its tension never pulls the end back
+    errors = tuple(np.asarray(x) for x in rp.errors(q_new, sdf, robot, d_star))
+    return state, q_new, errors
 
 
 def execute_path(
@@ -257,14 +236,14 @@ def execute_path(
     d_star: float,
     table_height: float = 0.0,
     replan: bool = True,
-    frozen: np.ndarray | None = None,
+    capture_at: np.ndarray | None = None,
     t0: float = 0.0,
     progress: Callable[[int, int], None] | None = None,
 ) -> Execution:
     """Execute q_path (N, 7) [rad] from its first waypoint (where the camera already is and whose frame
     M_c has already seen). prior_surface: M_p's surface points and outward normals (N, 3) each, the
-    fallback where nothing has been observed (see `osvp_jax.pipeline.blend`). frozen (N,) bool:
-    waypoints the replanner leaves as they are (the joint-space bridges of IK branch switches)."""
+    fallback where nothing has been observed (see `osvp_jax.pipeline.blend`). capture_at: waypoint
+    indices where frames are taken instead of by `capture_spacing` / `capture_angle` (None)."""
     q_path = np.asarray(q_path, np.float64)
     n = len(q_path)
     rc = config.replan
@@ -275,8 +254,7 @@ def execute_path(
         d_star=d_star, table_height=table_height, bound_center=np.asarray(region.center, np.float32),
         bound_radius=float(np.linalg.norm(region.half_extent)), groove_orient=config.groove_orient,
         # waypoint 0 is where the camera already is: never moved
-        frozen=np.concatenate([[True], np.zeros(n - 1, bool) if frozen is None else np.asarray(frozen, bool)[1:],
-                               np.ones(n_pad - n, bool)]),
+        frozen=np.concatenate([[True], np.zeros(n - 1, bool), np.ones(n_pad - n, bool)]),
     )  # fmt: skip
     w = params.weights
     params = params.with_weights(ten=w.ten * config.smoothness_scale, curv=w.curv * config.smoothness_scale)
@@ -303,32 +281,68 @@ def execute_path(
 
     T_exec = np.asarray(robot.camera_pose(q_path[:1]), np.float64)
     last_T = T_exec[0]
-    s_travel = 0.0
     frames_i, frames_T, frames_t = [], [], []
     executed = [q_path[0]]
     poses = [T_exec[0]]
     towards = [0]
     counts = collections.Counter()
+    capture_set = set() if capture_at is None else {int(i) for i in capture_at}
+    stopped = ""
+    t_now = t0
+    v_lim = np.asarray(robot.velocity_limit, np.float64)
+    w = params.weights
+    safer = params.with_weights(collision=w.collision * config.safety_weight_scale, table=w.table * config.safety_weight_scale)
     for k, start in enumerate(range(0, n, rc.stride)):
         stop = min(start + rc.stride, n)
         if replan:
             t_r = time.perf_counter()
             sdf = current_sdf()
-            state, q_work, (ed, eo) = _replan_chunk(rp, state, q_work, sdf, robot, params, k, start, stop, config,
+            q_before, state_before = q_work, state
+            state, q_work, (ed, eo) = _replan_chunk(rp, state, q_work, sdf, robot, params, k, start, n, config,
                                                     d_star, counts)  # fmt: skip
+            steps, T_steps = _poses_through(robot, q_work, start, stop, config)
+            # the chunk is checked before it runs; one that fails is replanned with the collision and table
+            # terms raised; if it still fails, the path as it was before this chunk's replanning is
+            # executed if it passes; else the robot stops where it is
+            lo = max(start, 1)
+            problem = _check(robot, q_work, steps, lo, stop, sdf, table_height, config)
+            counts["chunks_rejected"] += bool(problem)
+            for _ in range(config.safety_rounds if problem else 0):
+                state, q_work, (ed, eo) = _replan_chunk(rp, state, q_work, sdf, robot, safer, k, start, n, config,
+                                                        d_star, counts)  # fmt: skip
+                steps, T_steps = _poses_through(robot, q_work, start, stop, config)
+                if not (problem := _check(robot, q_work, steps, lo, stop, sdf, table_height, config)):
+                    break
+            if problem:
+                steps_b, T_b = _poses_through(robot, q_before, start, stop, config)
+                if not _check(robot, q_before, steps_b, lo, stop, sdf, table_height, config):
+                    q_work, state, steps, T_steps, problem = q_before, state_before, steps_b, T_b, ""
+                    ed, eo = (np.asarray(x) for x in rp.errors(q_work, sdf, robot, d_star))
+                    counts["reverted"] += 1
+            timings["replan"] += time.perf_counter() - t_r
+            if problem:
+                stopped = f"stopped before waypoint {lo} of {n}: {problem}"
+                break
             e_dist[start:stop] = ed[start:stop]
             e_orient[start:stop] = eo[start:stop]
-            timings["replan"] += time.perf_counter() - t_r
-        steps, T_steps = _poses_through(robot, q_work, start, stop, config)
+        else:
+            steps, T_steps = _poses_through(robot, q_work, start, stop, config)
         for j, ((i, q_i), T_i) in enumerate(zip(steps, T_steps)):
-            s_travel += float(np.linalg.norm(T_i[:3, 3] - poses[-1][:3, 3]))
+            travel = float(np.linalg.norm(T_i[:3, 3] - poses[-1][:3, 3]))
+            dt = step_time(q_i - executed[-1], travel, config.speed, v_lim)
+            counts["slowed"] += dt > travel / config.speed + 1e-12
+            t_now += dt
             executed.append(q_i)
             poses.append(T_i)
             towards.append(i)
-            moved = np.linalg.norm(T_i[:3, 3] - last_T[:3, 3]) >= config.capture_spacing
-            turned = _rotation_angle(last_T[:3, :3], T_i[:3, :3]) >= config.capture_angle
-            if moved or turned or (i == n - 1 and j == len(steps) - 1):
-                t_now = t0 + s_travel / config.speed
+            at_waypoint = j == len(steps) - 1 or steps[j + 1][0] != i  # the step arrives at waypoint i
+            if capture_at is None:
+                moved = np.linalg.norm(T_i[:3, 3] - last_T[:3, 3]) >= config.capture_spacing
+                turned = _rotation_angle(last_T[:3, :3], T_i[:3, :3]) >= config.capture_angle
+                take = moved or turned or (i == n - 1 and at_waypoint)
+            else:
+                take = at_waypoint and i in capture_set
+            if take:
                 t_c = time.perf_counter()
                 frame = capture(q_i, t_now)
                 timings["capture"] += time.perf_counter() - t_c
@@ -349,21 +363,23 @@ def execute_path(
                 last_T = T_i
         if progress is not None:
             progress(stop, n)
+    if stopped:
+        messages.append(stopped)
+    if counts["chunks_rejected"]:
+        messages.append(f"{counts['chunks_rejected']} chunks failed the check before execution (replanned with the "
+                        f"collision terms x{config.safety_weight_scale:g})")  # fmt: skip
+    if counts["reverted"]:
+        messages.append(f"{counts['reverted']} chunks were executed as planned before their replanning (the "
+                        "replanned one failed its check)")  # fmt: skip
+    if counts["slowed"]:
+        messages.append(f"{counts['slowed']} steps slowed below {config.speed} m/s by the joint velocity limits")
     if counts["rejected"]:
         messages.append(f"{counts['rejected']} replanning windows had a non-finite step (not applied)")
     if counts["skipped"]:
         messages.append(f"{counts['skipped']} of {len(frames_i)} frames did not show the object and were skipped by M_c")
-    if counts["partial"]:
-        messages.append(f"{counts['partial']} replanning windows were applied in part (backtracking): the whole update jumped")
-    if counts["ramped"]:
-        messages.append(f"{counts['ramped']} replanning windows were ramped in and out (a step would have been longer than max_camera_step)")
-    if counts["extra"]:
-        messages.append(f"{counts['extra']} extra replanning rounds where a chunk was still off d* or the normal")
-    if counts["unsmooth"]:
-        messages.append(f"{counts['unsmooth']} replanning windows were not applied: the camera would have jumped")
     return Execution(
         q=np.asarray(executed), T_world_cam=np.asarray(poses), waypoint_index=np.asarray(towards, int), q_initial=q_path,
         frame_index=np.asarray(frames_i, int), frame_T_world_cam=np.asarray(frames_T).reshape(-1, 4, 4),
         frame_time=np.asarray(frames_t), e_dist_model=e_dist, e_orient_model=e_orient, timings=timings,
-        messages=tuple(messages),
+        messages=tuple(messages), n_chunks_rejected=int(counts["chunks_rejected"]), stopped=stopped,
     )  # fmt: skip

@@ -19,8 +19,8 @@ import trimesh
 
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
-from osvp_jax.path import JointPath, PosePath, bridge_jumps, conform_to_standoff, densify, look_at_bridges
-from osvp_jax.path import false_runs, solve_joint_path
+from osvp_jax.path import JointPath, PosePath, avoided_radius, bridge_jumps, densify, look_at_bridges, straight_segments
+from osvp_jax.path import count_jumps, false_runs, solve_joint_path
 from osvp_jax.pipeline.config import PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.frames import backproject
@@ -63,7 +63,10 @@ class PipelineResult:
     execution, M_c at the end, the reconstruction (M_c's mesh where observed, see
     PipelineConfig.reconstruction_radius; None if there is no surface) and the fused point cloud
     (P, 3) of all frames' object points; timings [s] (planning_s: initial frame to initial joint
-    path; total_s: everything) and messages."""
+    path; total_s: everything) and messages; diagnostics: n_reconfigurations (joint steps of the
+    initial path's IK over PipelineConfig.max_joint_step: branch switches the path bridges in joint space)
+    and initial_max_abs_e_dist_prior_m (the initial path's largest |phi_p(p) - d*| against M_p's
+    surface points, without ground truth)."""
 
     method: str
     initial_frame: Frame
@@ -79,16 +82,17 @@ class PipelineResult:
     cloud: np.ndarray
     timings: dict
     messages: tuple[str, ...]
+    diagnostics: dict = dataclasses.field(default_factory=dict)
 
 
-def freeze_short_runs(frozen: np.ndarray, min_run: int) -> np.ndarray:
-    """frozen (N,) bool with every run of unfrozen waypoints shorter than min_run frozen as well: a
-    few free waypoints between fixed ones would be pulled alone toward the surface and spike."""
-    out = np.asarray(frozen, bool).copy()
-    for a, b in false_runs(out):
-        if b - a < min_run:
-            out[a:b] = True
-    return out
+def join_views(plan: ViewPlan, prior: Prior, config: PipelineConfig) -> PosePath:
+    """The dense poses through the plan's views: SLERP about the centre (Sec. IV-C, `config.join ==
+    "slerp"`) or the baselines' straight segments, around the sphere of radius sqrt(2) x the prior's
+    largest half-extent where a segment would cut it ("straight")."""
+    if config.join == "slerp":
+        return densify(plan.T_world_cam, plan.center, config.interpolation)
+    radius = avoided_radius(prior.surface_points, prior.radius)
+    return straight_segments(plan.T_world_cam, plan.center, radius, config.interpolation.spacing)
 
 
 def _progress(progress, stage, done=None, total=None):
@@ -151,38 +155,35 @@ def run_pipeline(
 
     _progress(progress, "initial path")
     t0 = time.perf_counter()
-    poses = densify(plan.T_world_cam, plan.center, config.interpolation)
-    if config.conform is not None:
-        phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.conform_tau)
-        poses = conform_to_standoff(poses, phi_prior, plan.center, config.d_star, config.conform,
-                                    min_z=pc.table_height + config.conform_min_height)  # fmt: skip
+    poses = join_views(plan, prior, config)
     if len(poses) > config.max_waypoints:
         raise PlanningError(f"the initial path has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
                             "raise the interpolation spacing")  # fmt: skip
-    joint_path = solve_joint_path(robot, poses, q_start, config.joint_path, q_hints=plan.q)
+    joint_path = solve_joint_path(robot, poses, q_start, config.joint_path, q_hints=plan.q, q_views=plan.q)
     if not joint_path.ok:
         messages.append(f"initial path IK: {joint_path.message}")
     if joint_path.success.mean() < 0.5:
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
     if config.bridge is not None:
-        targets = prior.surface_points if config.bridge_target == "surface" else None
         q_initial, original = look_at_bridges(robot, q_initial, original, plan.center, pc.table_height,
-                                              config.max_joint_step, config.bridge, targets)  # fmt: skip
-    # with freeze_bridges, the bridges and 2 waypoints on each side are not replanned (a reconfiguration
-    # has no pose to fix); measured on the sphere, freezing them made MDE worse (30.9 vs 19.4 mm), so off
-    frozen = None
-    if config.freeze_bridges:
-        frozen = freeze_short_runs(np.convolve(~original, np.ones(5), mode="same") > 0, min_run=10)
+                                              config.max_joint_step, config.bridge)  # fmt: skip
     if len(q_initial) > len(joint_path.q):
         messages.append(f"{len(q_initial) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
+    phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.execution.surface_tau)
+    p_initial = np.asarray(robot.camera_pose(q_initial))[:, :3, 3]
+    diagnostics = {
+        "n_reconfigurations": count_jumps(np.concatenate([q_start[None], joint_path.q]), config.max_joint_step),
+        "initial_max_abs_e_dist_prior_m": float(np.abs(np.asarray(phi_prior(p_initial)) - config.d_star).max()),
+    }
     timings["path_ik"] = time.perf_counter() - t0
     timings["planning_s"] = time.perf_counter() - t_start
 
     t0 = time.perf_counter()
     execution = execute_path(
         q_initial, robot, capture, online, observed, (prior.surface_points, prior.surface_normals), config.execution,
-        d_star=config.d_star, table_height=pc.table_height, replan=replan, frozen=frozen,
+        d_star=config.d_star, table_height=pc.table_height, replan=replan,
+        capture_at=np.flatnonzero(original)[poses.view_index] if config.capture == "views" else None,
         progress=None if progress is None else (lambda d, n: progress("execution", d, n)),
     )  # fmt: skip
     messages += list(execution.messages)
@@ -207,7 +208,7 @@ def run_pipeline(
     return PipelineResult(
         method=method, initial_frame=frame0, region=region, prior_map=prior_map, prior=prior, plan=plan,
         pose_path=poses, joint_path=joint_path, execution=execution, final_map=final_map, reconstruction=recon,
-        cloud=cloud, timings=timings, messages=tuple(messages),
+        cloud=cloud, timings=timings, messages=tuple(messages), diagnostics=diagnostics,
     )  # fmt: skip
 
 

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 from kinematics import check_q
 from kinematics.model import Robot
 from osvp_jax.planner import ik
-from osvp_jax.planner.ordering import EXACT_MAX, shortest_open_path, sphere_avoiding_distances
+from osvp_jax.planner.ordering import EXACT_MAX, joint_aware_path, shortest_open_path, sphere_avoiding_distances
 from osvp_jax.planner.prior import Prior
 from osvp_jax.planner.setcover import CoverResult, set_cover
 from osvp_jax.planner.viewspace import SOURCE_INITIAL, SOURCE_SPHERE, Candidates, ViewSpaceConfig
@@ -35,6 +35,9 @@ class PlannerConfig:
     cover_time_limit: float = 10.0  # [s] HiGHS limit; the incumbent is returned after it
     exact_max: int = EXACT_MAX  # Held-Karp up to this many views, the 2-opt/Or-opt heuristic above
     obstacle_radius: float | None = None  # [m] sphere the edge costs avoid; None: the prior's radius
+    # [m/rad] joint-space distance between consecutive views' IK solutions added to the edge cost, the
+    # order and each view's solution chosen together (ordering.joint_aware_path); None: Cartesian only
+    joint_weight: float | None = 0.1
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -68,11 +71,15 @@ class ViewPlan:
 
 def with_initial_view(robot: Robot, q_start: np.ndarray, cands: Candidates) -> Candidates:
     T0 = np.asarray(robot.camera_pose(q_start), np.float64)[None]
+    q0 = np.asarray(q_start, np.float64)[None]
+    Qs, valid = cands.solutions()
     return Candidates(
         T_world_cam=np.concatenate([T0, cands.T_world_cam]),
-        q=np.concatenate([np.asarray(q_start, np.float64)[None], cands.q]),
+        q=np.concatenate([q0, cands.q]),
         source=np.concatenate([[SOURCE_INITIAL], cands.source]),
         n_generated=cands.n_generated,
+        q_solutions=np.concatenate([np.repeat(q0[:, None], Qs.shape[1], axis=1), Qs]),  # the start: where it is
+        solution_valid=np.concatenate([np.eye(1, Qs.shape[1], dtype=bool), valid]),
     )
 
 
@@ -134,7 +141,15 @@ def order_plan(
     selected = np.concatenate([[first[-1]], rest]).astype(int)
     radius = config.obstacle_radius if config.obstacle_radius is not None else prior.radius
     D = sphere_avoiding_distances(cands.T_world_cam[selected, :3, 3], prior.center, radius)
-    order, cost, exact = shortest_open_path(D, 0, config.exact_max)
+    Qs, valid = cands.solutions()
+    q_sel = cands.q
+    if config.joint_weight is None or Qs.shape[1] == 1:
+        order, cost, exact = shortest_open_path(D, 0, config.exact_max)
+        q_views = cands.q[selected[order]]
+    else:
+        order, sol, cost, exact = joint_aware_path(D, Qs[selected], valid[selected], config.joint_weight, 0,
+                                                   config.exact_max)  # fmt: skip
+        q_views = Qs[selected[order], sol]
     if not exact:
         messages.append(f"{len(selected)} views > exact_max={config.exact_max}: order by 2-opt/Or-opt heuristic")
     for a, b in zip(first[:-1], first[1:]):
@@ -142,12 +157,13 @@ def order_plan(
     timings["order"] = time.perf_counter() - t0
 
     idx = np.concatenate([first[:-1], selected[order]]).astype(int)
+    q_views = np.concatenate([q_sel[first[:-1]], q_views])
     hits = np.asarray(A[idx].sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
     coverable = np.asarray(A.sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
     coverage = float(hits.sum() / coverable.sum()) if coverable.any() else 0.0
     return ViewPlan(
         T_world_cam=cands.T_world_cam[idx],
-        q=cands.q[idx],
+        q=q_views,
         candidate_index=idx,
         candidates=cands,
         visibility=A,

@@ -6,6 +6,12 @@ one size at once): O(2^m m^2) time and O(2^m m) memory for m = n - 1 views after
 moves until no move helps (tests check it against Held-Karp). Edge costs avoid the object: the
 shortest path around a sphere of radius rho about the centre (the baselines' rule: a straight
 segment if it misses the sphere, else entry tangent + great-circle arc + exit tangent).
+
+`joint_aware_path` orders views and picks one of each view's IK solutions together (a generalized
+TSP over (view, solution) pairs): the edge cost adds the joint-space distance between the two
+solutions to the Cartesian one, so that consecutive views are joined within one IK branch where one
+exists. Exact (Held-Karp over subsets x last view x its solution) up to `exact_max` views; above it,
+the Cartesian heuristic order with the solutions chosen by dynamic programming along it.
 """
 
 from __future__ import annotations
@@ -160,6 +166,104 @@ def shortest_open_path(D: np.ndarray, start: int = 0, exact_max: int = EXACT_MAX
     return (*heuristic_path(D, start), False)
 
 
+def solution_distances(Q: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Joint-space distance [rad] (Euclidean) between every pair of IK solutions: Q (n, S, d)
+    solutions of n views, valid (n, S) bool; (n, S, n, S), inf where either solution is invalid."""
+    Q = np.asarray(Q, np.float64)
+    d = np.linalg.norm(Q[:, :, None, None, :] - Q[None, None, :, :, :], axis=-1)
+    ok = np.asarray(valid, bool)
+    return np.where(ok[:, :, None, None] & ok[None, None], d, np.inf)
+
+
+def _chain_solutions(C: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, float]:
+    """For a fixed view order, the solution per view minimizing the summed edge costs C (n, S, n, S)
+    (Viterbi); the first view's solution is 0. Returns (solution (n,), cost)."""
+    S = C.shape[1]
+    cost = np.full(S, np.inf)
+    cost[0] = 0.0
+    back = []
+    for a, b in zip(order[:-1], order[1:]):
+        total = cost[:, None] + C[a, :, b, :]
+        back.append(np.argmin(total, axis=0))
+        cost = total[back[-1], np.arange(S)]
+    sol = np.zeros(len(order), int)
+    sol[-1] = int(np.argmin(cost))
+    for k in range(len(order) - 1, 0, -1):
+        sol[k - 1] = back[k - 1][sol[k]]
+    return sol, float(cost.min())
+
+
+def joint_aware_path(D: np.ndarray, Q: np.ndarray, valid: np.ndarray, joint_weight: float, start: int = 0,
+                     exact_max: int = EXACT_MAX) -> tuple[np.ndarray, np.ndarray, float, bool]:  # fmt: skip
+    """Open path from view `start` (its solution 0 fixed: where the robot is) over all n views,
+    choosing per view one of its IK solutions Q (n, S, d) [rad] (valid (n, S); each view needs one),
+    minimizing sum D[i, j] + joint_weight * ||q_ia - q_jb|| over consecutive pairs (D [m], joint_weight
+    [m/rad]). Returns (order (n,), solution (n,) per position of the order, cost, exact)."""
+    D = _check_matrix(D, start)
+    valid = np.asarray(valid, bool)
+    n, S = valid.shape
+    if Q.shape[:2] != (n, S):
+        raise ValueError(f"Q must be (n={n}, S={S}, d), got {Q.shape}")
+    return generalized_path(D[:, None, :, None] + joint_weight * solution_distances(Q, valid), start, exact_max)
+
+
+def generalized_path(C: np.ndarray, start: int = 0, exact_max: int = EXACT_MAX):
+    """The generalized TSP of `joint_aware_path` for any edge costs C (n, S, n, S) between (view,
+    solution) pairs (inf: no edge); the start view's solution 0 is fixed and every other view is
+    visited once in one of its solutions. Exact Held-Karp over (subset, last view, its solution) up
+    to exact_max views, else the heuristic order on each view pair's cheapest edge with the
+    solutions chosen along it. Returns (order (n,), solution (n,), cost, exact)."""
+    C = np.asarray(C, np.float64).copy()
+    n, S = C.shape[:2]
+    if C.shape != (n, S, n, S) or not 0 <= start < n:
+        raise ValueError(f"C must be (n, S, n, S) with 0 <= start < n, got {C.shape}, start {start}")
+    C[start, 1:] = np.inf
+    C[:, :, start, 1:] = np.inf
+    if n == 1:
+        return np.array([start]), np.zeros(1, int), 0.0, True
+    if n > exact_max:  # the heuristic on the cheapest edge per view pair, then the solutions along its order
+        best = C.min(axis=(1, 3))
+        order, _ = heuristic_path(np.where(np.isfinite(best), best, 1e6), start)
+        sol, cost = _chain_solutions(C, order)
+        return order, sol, cost, False
+    others = np.array([i for i in range(n) if i != start])
+    m = n - 1
+    Co = C[np.ix_(others, np.arange(S), others, np.arange(S))]  # (m, S, m, S)
+    full = 1 << m
+    dp = np.full((full, m, S), np.inf)
+    parent = np.full((full, m, S, 2), -1, dtype=np.int16)
+    bits = 1 << np.arange(m)
+    dp[bits, np.arange(m)] = C[start, 0][others]
+    masks = np.arange(full)
+    popcount = np.zeros(full, np.int64)
+    for b in range(m):
+        popcount += (masks >> b) & 1
+    flat = Co.reshape(m * S, m, S)
+    for size in range(2, m + 1):
+        layer = masks[popcount == size]
+        for j in range(m):
+            sel = layer[(layer >> j) & 1 == 1]
+            prev = sel ^ (1 << j)
+            cand = dp[prev].reshape(len(sel), m * S, 1) + flat[:, j, :][None]  # (len, m S, S)
+            best = np.argmin(cand, axis=1)  # (len, S)
+            dp[sel, j] = np.take_along_axis(cand, best[:, None, :], axis=1)[:, 0]
+            parent[sel, j, :, 0], parent[sel, j, :, 1] = best // S, best % S
+    last, last_s = np.unravel_index(int(np.argmin(dp[full - 1])), (m, S))
+    cost = float(dp[full - 1, last, last_s])
+    if not np.isfinite(cost):
+        raise ValueError("no sequence of (view, IK solution) pairs joins the views")
+    path, mask = [], full - 1
+    while last >= 0:
+        path.append((int(last), int(last_s)))
+        p_last, p_s = parent[mask, last, last_s]
+        mask ^= 1 << int(last)
+        last, last_s = int(p_last), int(p_s)
+    path.reverse()
+    order = np.array([start] + [int(others[i]) for i, _ in path])
+    sol = np.array([0] + [s for _, s in path])
+    return order, sol, cost, True
+
+
 def _check_matrix(D, start):
     D = np.asarray(D, np.float64)
     if D.ndim != 2 or D.shape[0] != D.shape[1] or len(D) == 0:
@@ -175,7 +279,10 @@ __all__ = [
     "EXACT_MAX",
     "held_karp",
     "heuristic_path",
+    "generalized_path",
+    "joint_aware_path",
     "path_cost",
     "shortest_open_path",
+    "solution_distances",
     "sphere_avoiding_distances",
 ]

@@ -36,6 +36,8 @@ class ViewSpaceConfig:
     min_camera_height: float = 0.05  # camera at least this far above the table [m]
     collision_margin: float = 0.01  # clearance of every robot sphere [m]
     n_seeds: int = 8  # IK seeds per candidate (home + random)
+    n_solutions: int = 4  # distinct IK solutions kept per candidate (the first: nearest to home)
+    distinct_solution: float = 0.3  # [rad] solutions closer than this in every joint count as one
     ik: ik.IKConfig = ik.IKConfig(n_iters=40, free_roll=True)
     seed: int = 0
 
@@ -51,12 +53,22 @@ class ViewSpaceConfig:
 @dataclasses.dataclass(frozen=True, eq=False)
 class Candidates:
     """Reachable candidate views: achieved camera poses T_world_cam (M, 4, 4), joint solutions q (M, 7),
-    source (M,) (0 surface-normal, 1 sphere, 2 initial view); n_generated before the filter."""
+    source (M,) (0 surface-normal, 1 sphere, 2 initial view); n_generated before the filter;
+    q_solutions (M, S, 7) distinct collision-free IK solutions of each view's position and optical
+    axis (roll free; the first is q) and solution_valid (M, S) which of them exist."""
 
     T_world_cam: np.ndarray
     q: np.ndarray
     source: np.ndarray
     n_generated: int
+    q_solutions: np.ndarray | None = None
+    solution_valid: np.ndarray | None = None
+
+    def solutions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q_solutions (M, S, 7), solution_valid (M, S)); only q when no alternatives were kept."""
+        if self.q_solutions is None:
+            return self.q[:, None], np.ones((len(self.q), 1), bool)
+        return self.q_solutions, self.solution_valid
 
     def __len__(self) -> int:
         return len(self.T_world_cam)
@@ -173,12 +185,35 @@ def reachable_candidates(
     best, found = ik.pick_best(res, usable=free, q_ref=np.asarray(robot.home))
     q = q_all[np.arange(n_gen), best][found]
     T = np.asarray(robot.camera_pose(q), np.float64) if len(q) else np.zeros((0, 4, 4))
-    return Candidates(T_world_cam=T, q=q, source=src[found], n_generated=n_gen)
+    usable = np.asarray(res.success) & free
+    Qs, valid = distinct_solutions(q_all[found], usable[found], best[found], config.n_solutions,
+                                   config.distinct_solution)  # fmt: skip
+    return Candidates(T_world_cam=T, q=q, source=src[found], n_generated=n_gen, q_solutions=Qs, solution_valid=valid)
+
+
+def distinct_solutions(q_seeds: np.ndarray, usable: np.ndarray, first: np.ndarray, n_keep: int, tol: float):
+    """Per target, up to n_keep usable solutions among its seeds' (q_seeds (M, n_seeds, d)) that differ
+    from each other by more than tol [rad] in some joint, the seed `first` (M,) first; returns
+    (Q (M, n_keep, d), valid (M, n_keep)). Unused slots repeat the first solution."""
+    M, n_seeds, d = q_seeds.shape
+    Q = np.repeat(q_seeds[np.arange(M), first][:, None], n_keep, axis=1)
+    valid = np.zeros((M, n_keep), bool)
+    valid[:, 0] = True
+    for m in range(M):
+        k = 1
+        for s in range(n_seeds):
+            if k == n_keep:
+                break
+            if usable[m, s] and np.all(np.abs(Q[m, :k] - q_seeds[m, s]).max(axis=1) > tol):
+                Q[m, k], valid[m, k] = q_seeds[m, s], True
+                k += 1
+    return Q, valid
 
 
 __all__ = [
     "Candidates",
     "ViewSpaceConfig",
+    "distinct_solutions",
     "farthest_point_indices",
     "fibonacci_directions",
     "generate_candidates",

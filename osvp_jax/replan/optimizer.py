@@ -95,16 +95,33 @@ class StepInfo(NamedTuple):
     finite: jax.Array
 
 
+def clip_per_waypoint(max_norm) -> optax.GradientTransformation:
+    """Scale each waypoint's gradient (the rows of an (..., N, n_dof) update) to a norm of at most
+    max_norm, independently: unlike optax.clip_by_global_norm, a long window is not slowed down by its
+    length, and one steep waypoint does not hold back the others."""
+
+    def update_fn(updates, state, params=None):
+        del params
+
+        def clip(g):
+            norm = jnp.linalg.norm(g, axis=-1, keepdims=True)
+            return g * jnp.minimum(1.0, max_norm / jnp.maximum(norm, 1e-30))
+
+        return jax.tree.map(clip, updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update_fn)
+
+
 def gradient_descent(learning_rate: float = 1e-3, max_norm: float | None = None) -> optax.GradientTransformation:
     """Eq. (11), q <- q - eta dE/dq, as optax.sgd with eta kept in the state (inject_hyperparams), so a
-    new eta (`init(..., learning_rate=...)`) does not recompile. max_norm [rad / eta]: clip the
-    gradient's global norm first (optax.clip_by_global_norm), so that one step moves the path by at
-    most eta * max_norm even where a penalty is steep (a robot sphere deep below the table)."""
+    new eta (`init(..., learning_rate=...)`) does not recompile. max_norm [rad / eta]: clip each
+    waypoint's gradient first (`clip_per_waypoint`), so that one step moves a waypoint by at most
+    eta * max_norm even where a penalty is steep (a robot sphere deep below the table)."""
     if max_norm is None:
         return optax.inject_hyperparams(optax.sgd)(learning_rate=learning_rate)
 
     def clipped_sgd(learning_rate, max_norm):
-        return optax.chain(optax.clip_by_global_norm(max_norm), optax.sgd(learning_rate))
+        return optax.chain(clip_per_waypoint(max_norm), optax.sgd(learning_rate))
 
     return optax.inject_hyperparams(clipped_sgd)(learning_rate=learning_rate, max_norm=max_norm)
 
