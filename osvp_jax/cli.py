@@ -198,8 +198,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
         if Path(args.objects).is_dir() and (Path(args.objects) / "objects.json").is_file():
             os.environ["OSVP_JAX_OBJECTS"] = str(Path(args.objects).resolve())  # workers inherit it
         trial_fn = functools.partial(experiment.campaign_trial, config=_trial_config(args))
-        result = campaign.run_campaign(objects, methods, args.trials, args.out, trial_fn, workers=args.workers,
-                                       progress=not args.quiet, retry_failed=args.retry_failed,
+        seeds = list(range(args.first_seed, args.first_seed + args.trials))
+        result = campaign.run_campaign(objects, methods, args.trials, args.out, trial_fn, seeds=seeds,
+                                       workers=args.workers, progress=not args.quiet, retry_failed=args.retry_failed,
                                        compile_cache_dir=args.compile_cache)  # fmt: skip
     except ValueError as err:
         print(f"osvp-jax bench: {err}", file=sys.stderr)
@@ -269,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--objects", default="toy_duck,mug,potted_plant", metavar="NAMES|DIR",
                        help="comma-separated object names, or a folder (its objects.json, else its mesh files)")  # fmt: skip
     bench.add_argument("--trials", type=int, default=3, metavar="N", help="initial views per object (default: 3)")
+    bench.add_argument("--first-seed", type=int, default=0, metavar="S",
+                       help="trial i uses seed S + i (default: 0); e.g. tune on seeds 0-1, report on 100 and up")  # fmt: skip
     bench.add_argument("--methods", default=",".join(METHODS[:3]),
                        help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(METHODS[:3])}: Table I's "
                             "main rows; the others are ablations)")  # fmt: skip

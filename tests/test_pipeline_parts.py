@@ -1,6 +1,8 @@
 """Parts of the pipeline (osvp_jax.pipeline): finding the object in a frame, its region, the blend of
 M_c with M_p, the padding of the executed path. The end-to-end runs are in test_pipeline_e2e.py."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -294,7 +296,7 @@ def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
     pts, nrm = _sphere_points(center, radius, 800)
     cfg = ExecutionConfig(replan=ReplanConfig(window=10, stride=5, iters_per_window=5,
                                               energy=EnergyConfig(sphere_queries=16, normal_gradient=False)),
-                          safety_rounds=1)  # fmt: skip
+                          )  # fmt: skip
     sdf = analytic_sdf.sphere(center, radius)
     # the check itself: the chunk through the ball fails, one far from it passes
     assert "collision sphere" in check_chunk(robot, q[25], q[26:35], q[26:35], sdf, 0.0, cfg)
@@ -306,13 +308,21 @@ def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
         T = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
         return Frame(np.zeros((2, 2), np.float32), Intrinsics(1.0, 1.0, 1.0, 1.0, 2, 2), T, time)
 
-    region_map = _NoMap(center)
-    observed = ObservedPoints(region_map.region, PerceptionConfig())
-    ex = execute_path(q, robot, capture, region_map, observed, (pts, nrm), cfg, d_star=0.25, replan=True)
-    assert ex.stopped.startswith("stopped before waypoint") and ex.n_chunks_rejected >= 1
-    assert len(ex.q) < len(q)  # the path so far
-    clearance = np.asarray(sdf(jnp.asarray(robot.sphere_centers(ex.q)).reshape(-1, 3))).reshape(len(ex.q), -1)
-    assert (clearance - np.asarray(robot.sphere_radii)).min() > 0.0  # nothing executed touches the ball
+    def run(safety_rounds):
+        region_map = _NoMap(center)
+        observed = ObservedPoints(region_map.region, PerceptionConfig())
+        return execute_path(q, robot, capture, region_map, observed, (pts, nrm),
+                            dataclasses.replace(cfg, safety_rounds=safety_rounds), d_star=0.25, replan=True)  # fmt: skip
+
+    def least_clearance(ex):
+        phi = np.asarray(sdf(jnp.asarray(robot.sphere_centers(ex.q)).reshape(-1, 3))).reshape(len(ex.q), -1)
+        return (phi - np.asarray(robot.sphere_radii)).min()
+
+    fixed = run(1)  # the round with the collision terms x10 takes the hand around the ball
+    assert fixed.n_chunks_rejected >= 1 and least_clearance(fixed) > 0.0
+    stopped = run(0)  # no such round: the chunk through the ball is not executed, the robot stops before it
+    assert stopped.stopped.startswith("stopped before waypoint") and stopped.n_chunks_rejected == 1
+    assert stopped.waypoint_index.max() < len(q) - 1 and least_clearance(stopped) > 0.0  # the path so far, clear
 
 
 class _RevealedSurface:
