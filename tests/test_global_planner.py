@@ -394,3 +394,26 @@ def test_free_roll_path_ik_avoids_the_reconfigurations_of_a_recorded_segment(rob
     T = np.asarray(robot.camera_pose(after.q), np.float64)  # the poses are met: position and optical axis
     assert np.linalg.norm(T[:, :3, 3] - path.p_world, axis=1).max() <= 1e-3
     assert np.arccos(np.clip(np.sum(T[:, :3, 2] * path.R_world_cam[:, :, 2], axis=1), -1, 1)).max() <= 0.01
+
+
+def test_straight_segments_go_around_the_sphere_as_the_baselines_edge_cost():
+    """The baselines' path between two views: its length is the edge cost of
+    sphere_avoiding_distances (straight where the segment misses the sphere, tangent + arc + tangent
+    where it would cut it), it never enters the sphere, and the camera looks at the centre."""
+    from osvp_jax.path import straight_segments
+    from osvp_jax.planner.viewspace import look_at_rotation
+
+    c, rho = np.array([0.55, 0.0, 0.1]), 0.12
+    P = c + np.array([[0.3, 0.0, 0.0], [-0.3, 0.05, 0.1], [-0.1, 0.35, 0.2]])  # opposite sides, then a miss
+    T = np.tile(np.eye(4), (3, 1, 1))
+    T[:, :3, 3], T[:, :3, :3] = P, look_at_rotation(P, np.broadcast_to(c, P.shape))
+    path = straight_segments(T, c, rho, spacing=0.005)
+    D = sphere_avoiding_distances(P, c, rho)
+    for s in range(2):
+        i, j = path.view_index[s], path.view_index[s + 1]
+        seg = np.linalg.norm(np.diff(path.p_world[i : j + 1], axis=0), axis=1).sum()
+        assert seg == pytest.approx(D[s, s + 1], rel=2e-3)  # chords of the arc at 5 mm spacing
+    assert np.linalg.norm(path.p_world - c, axis=1).min() >= rho - 1e-9
+    np.testing.assert_allclose(path.p_world[path.view_index], P, atol=1e-12)
+    to_c = (c - path.p_world) / np.linalg.norm(c - path.p_world, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.sum(path.R_world_cam[:, :, 2] * to_c, axis=1), 1.0, atol=1e-9)

@@ -9,7 +9,7 @@ chunk from when it enters the horizon until it is executed, so a correction foun
 sight of a surface is spread over the waypoints before the camera gets there; the paper's sliding
 window of 20 is `ExecutionConfig.paper()`. Each chunk is checked before it runs (`check_chunk`:
 joint limits, continuity, predicted clearance from the map and the table); one that fails is
-replanned with the collision terms raised, and if it still fails the robot stops. The robot moves
+replanned with the collision and smoothness terms raised, and if it still fails the robot stops. The robot moves
 from waypoint to waypoint along the joint-space line; the poses it passes through on a long step
 are executed poses too (`interpolation_step`, `pose_spacing`), timed at the camera speed or slower
 where a joint would exceed its velocity limit. While a chunk is executed, frames are captured
@@ -291,7 +291,9 @@ def execute_path(
     t_now = t0
     v_lim = np.asarray(robot.velocity_limit, np.float64)
     w = params.weights
-    safer = params.with_weights(collision=w.collision * config.safety_weight_scale, table=w.table * config.safety_weight_scale)
+    k_safe = config.safety_weight_scale  # a failed chunk is replanned with its collision and smoothness terms raised
+    safer = params.with_weights(collision=w.collision * k_safe, table=w.table * k_safe, ten=w.ten * k_safe,
+                                curv=w.curv * k_safe)  # fmt: skip
     for k, start in enumerate(range(0, n, rc.stride)):
         stop = min(start + rc.stride, n)
         if replan:
@@ -301,8 +303,8 @@ def execute_path(
             state, q_work, (ed, eo) = _replan_chunk(rp, state, q_work, sdf, robot, params, k, start, n, config,
                                                     d_star, counts)  # fmt: skip
             steps, T_steps = _poses_through(robot, q_work, start, stop, config)
-            # the chunk is checked before it runs; one that fails is replanned with the collision and table
-            # terms raised; if it still fails, the path as it was before this chunk's replanning is
+            # the chunk is checked before it runs; one that fails is replanned with the collision, table and
+            # smoothness terms raised; if it still fails, the path as it was before this chunk's replanning is
             # executed if it passes; else the robot stops where it is
             lo = max(start, 1)
             problem = _check(robot, q_work, steps, lo, stop, sdf, table_height, config)
@@ -367,7 +369,7 @@ def execute_path(
         messages.append(stopped)
     if counts["chunks_rejected"]:
         messages.append(f"{counts['chunks_rejected']} chunks failed the check before execution (replanned with the "
-                        f"collision terms x{config.safety_weight_scale:g})")  # fmt: skip
+                        f"collision and smoothness terms x{config.safety_weight_scale:g})")  # fmt: skip
     if counts["reverted"]:
         messages.append(f"{counts['reverted']} chunks were executed as planned before their replanning (the "
                         "replanned one failed its check)")  # fmt: skip
