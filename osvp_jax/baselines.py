@@ -56,7 +56,8 @@ def clipped_radius(radius: float, object_radius: float, clip: tuple[float, float
 
 def _planner_config(ctx: PlanContext):
     """The planner settings the baselines order with: Cartesian edge costs around `avoided_radius`."""
-    return dataclasses.replace(ctx.config.planner, joint_weight=None, obstacle_radius=avoided_radius(ctx.prior.surface_points, ctx.prior.radius))
+    radius = avoided_radius(ctx.prior.surface_points, ctx.prior.radius)
+    return dataclasses.replace(ctx.config.planner, joint_weight=None, obstacle_radius=radius)
 
 
 def _sphere_candidates(ctx: PlanContext, n_views: int, radius: float):

@@ -271,7 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="comma-separated object names, or a folder (its objects.json, else its mesh files)")  # fmt: skip
     bench.add_argument("--trials", type=int, default=3, metavar="N", help="initial views per object (default: 3)")
     bench.add_argument("--first-seed", type=int, default=0, metavar="S",
-                       help="trial i uses seed S + i (default: 0); e.g. tune on seeds 0-1, report on 100 and up")  # fmt: skip
+                       help="trial i uses seed S + i (default: 0): tune on seeds 0-1, report on 100 and up")
     bench.add_argument("--methods", default=",".join(METHODS[:3]),
                        help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(METHODS[:3])}: Table I's "
                             "main rows; the others are ablations)")  # fmt: skip

@@ -70,7 +70,8 @@ def method_setup(method: str, config: PipelineConfig) -> tuple[Callable, bool, P
     from osvp_jax.pipeline import ExecutionConfig
 
     ex = config.execution
-    paper_ex = ExecutionConfig.paper(**{f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"})
+    rest = {f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"}
+    paper_ex = ExecutionConfig.paper(**rest)
     table = {
         "ours": (plan_ours, True, config),
         "ours-paper": (plan_ours, True, dataclasses.replace(config, execution=paper_ex)),
@@ -312,6 +313,7 @@ def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfi
     ]
 
 
-__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "method_setup", "campaign_trial", "TrialConfig", "TrialOutcome", "compute_metrics",
+__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "method_setup", "campaign_trial", "TrialConfig", "TrialOutcome",
+           "compute_metrics",
            "path_metrics", "remeasure_campaign",
            "initial_configuration", "nan_metrics", "run_trial", "write_outputs", "write_plots"]  # fmt: skip

@@ -311,8 +311,8 @@ def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
     def run(safety_rounds):
         region_map = _NoMap(center)
         observed = ObservedPoints(region_map.region, PerceptionConfig())
-        return execute_path(q, robot, capture, region_map, observed, (pts, nrm),
-                            dataclasses.replace(cfg, safety_rounds=safety_rounds), d_star=0.25, replan=True)  # fmt: skip
+        config = dataclasses.replace(cfg, safety_rounds=safety_rounds)
+        return execute_path(q, robot, capture, region_map, observed, (pts, nrm), config, d_star=0.25, replan=True)
 
     def least_clearance(ex):
         phi = np.asarray(sdf(jnp.asarray(robot.sphere_centers(ex.q)).reshape(-1, 3))).reshape(len(ex.q), -1)

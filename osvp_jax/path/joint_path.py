@@ -182,8 +182,9 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
     cpos = np.concatenate([pos[:, None], np.asarray(res.position_error, np.float64)[:K]], axis=1)
     crot = np.concatenate([rot[:, None], np.asarray(res.rotation_error, np.float64)[:K]], axis=1)
     if own is not None:
-        r1 = ik_core.solve(robot, jnp.asarray(padk(path.p_world), dtype), jnp.asarray(padk(path.R_world_cam), dtype),
-                           jnp.asarray(padk(own), dtype), jnp.zeros((m, robot.n_dof), dtype), weights, config.retry_ik)  # fmt: skip
+        p_pad, R_pad = jnp.asarray(padk(path.p_world), dtype), jnp.asarray(padk(path.R_world_cam), dtype)
+        r1 = ik_core.solve(robot, p_pad, R_pad, jnp.asarray(padk(own), dtype), jnp.zeros((m, robot.n_dof), dtype),
+                           weights, config.retry_ik)
         cq = np.concatenate([cq, np.asarray(r1.q, np.float64)[:K, None]], axis=1)
         cok = np.concatenate([cok, np.asarray(r1.success)[:K, None]], axis=1)
         cpos = np.concatenate([cpos, np.asarray(r1.position_error, np.float64)[:K, None]], axis=1)

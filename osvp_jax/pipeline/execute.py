@@ -9,9 +9,9 @@ chunk from when it enters the horizon until it is executed, so a correction foun
 sight of a surface is spread over the waypoints before the camera gets there; the paper's sliding
 window of 20 is `ExecutionConfig.paper()`. Each chunk is checked before it runs (`check_chunk`:
 joint limits, continuity, predicted clearance from the map and the table); one that fails is
-replanned with the collision and smoothness terms raised, and if it still fails the robot stops. The robot moves
-from waypoint to waypoint along the joint-space line; the poses it passes through on a long step
-are executed poses too (`interpolation_step`, `pose_spacing`), timed at the camera speed or slower
+replanned with the collision and smoothness terms raised, and if it still fails the robot stops.
+The robot moves from waypoint to waypoint along the joint-space line; the poses it passes through
+on a long step are executed poses too (`interpolation_step`, `pose_spacing`), timed at the camera speed or slower
 where a joint would exceed its velocity limit. While a chunk is executed, frames are captured
 (every `capture_spacing` metres or `capture_angle` radians) and update M_c and the observed points.
 `replan=False` runs the same loop without optimizing or checking (the baselines);
@@ -177,10 +177,11 @@ def check_chunk(robot, q_from: np.ndarray, q_waypoints: np.ndarray, q_through: n
     q_pad = np.concatenate([q_through, np.repeat(q_through[-1:], -k % 32, axis=0)])
     obj, tab = (np.asarray(x)[:k] for x in _sphere_clearances(robot, jnp.asarray(q_pad, robot.lower.dtype), sdf,
                                                               table_height, (0,)))  # fmt: skip
+    margin_mm = config.safety_margin * 1e3
     if obj.min() < config.safety_margin:
-        return f"a collision sphere {obj.min() * 1e3:.1f} mm from the surface estimate (< {config.safety_margin * 1e3:.0f} mm)"
+        return f"a collision sphere {obj.min() * 1e3:.1f} mm from the surface estimate (< {margin_mm:.0f} mm)"
     if tab.min() < config.safety_margin:
-        return f"a collision sphere {tab.min() * 1e3:.1f} mm above the table (< {config.safety_margin * 1e3:.0f} mm)"
+        return f"a collision sphere {tab.min() * 1e3:.1f} mm above the table (< {margin_mm:.0f} mm)"
     return ""
 
 
