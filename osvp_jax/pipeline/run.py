@@ -170,7 +170,8 @@ def run_pipeline(
                                               config.max_joint_step, config.bridge)  # fmt: skip
     if len(q_initial) > len(joint_path.q):
         messages.append(f"{len(q_initial) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
-    phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.execution.surface_tau)
+    phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.execution.surface_tau,
+                            box=(region.lo, region.hi))
     p_initial = np.asarray(robot.camera_pose(q_initial))[:, :3, 3]
     diagnostics = {
         "n_reconfigurations": count_jumps(np.concatenate([q_start[None], joint_path.q]), config.max_joint_step),
