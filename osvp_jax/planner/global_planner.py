@@ -72,7 +72,7 @@ class ViewPlan:
 def with_initial_view(robot: Robot, q_start: np.ndarray, cands: Candidates) -> Candidates:
     T0 = np.asarray(robot.camera_pose(q_start), np.float64)[None]
     q0 = np.asarray(q_start, np.float64)[None]
-    Qs, valid = cands.solutions()
+    Qs, valid, Ts = cands.solutions()
     return Candidates(
         T_world_cam=np.concatenate([T0, cands.T_world_cam]),
         q=np.concatenate([q0, cands.q]),
@@ -80,6 +80,7 @@ def with_initial_view(robot: Robot, q_start: np.ndarray, cands: Candidates) -> C
         n_generated=cands.n_generated,
         q_solutions=np.concatenate([np.repeat(q0[:, None], Qs.shape[1], axis=1), Qs]),  # the start: where it is
         solution_valid=np.concatenate([np.eye(1, Qs.shape[1], dtype=bool), valid]),
+        T_solutions=np.concatenate([np.repeat(T0[:, None], Qs.shape[1], axis=1), Ts]),
     )
 
 
@@ -141,15 +142,13 @@ def order_plan(
     selected = np.concatenate([[first[-1]], rest]).astype(int)
     radius = config.obstacle_radius if config.obstacle_radius is not None else prior.radius
     D = sphere_avoiding_distances(cands.T_world_cam[selected, :3, 3], prior.center, radius)
-    Qs, valid = cands.solutions()
-    q_sel = cands.q
+    Qs, valid, Ts = cands.solutions()
     if config.joint_weight is None or Qs.shape[1] == 1:
         order, cost, exact = shortest_open_path(D, 0, config.exact_max)
-        q_views = cands.q[selected[order]]
+        sol = np.zeros(len(order), int)
     else:
         order, sol, cost, exact = joint_aware_path(D, Qs[selected], valid[selected], config.joint_weight, 0,
                                                    config.exact_max)  # fmt: skip
-        q_views = Qs[selected[order], sol]
     if not exact:
         messages.append(f"{len(selected)} views > exact_max={config.exact_max}: order by 2-opt/Or-opt heuristic")
     for a, b in zip(first[:-1], first[1:]):
@@ -157,13 +156,13 @@ def order_plan(
     timings["order"] = time.perf_counter() - t0
 
     idx = np.concatenate([first[:-1], selected[order]]).astype(int)
-    q_views = np.concatenate([q_sel[first[:-1]], q_views])
+    sol = np.concatenate([np.zeros(len(first) - 1, int), sol])  # each view's chosen IK solution
     hits = np.asarray(A[idx].sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
     coverable = np.asarray(A.sum(axis=0)).ravel() > 0 if A.shape[1] else np.zeros(0, bool)
     coverage = float(hits.sum() / coverable.sum()) if coverable.any() else 0.0
     return ViewPlan(
-        T_world_cam=cands.T_world_cam[idx],
-        q=q_views,
+        T_world_cam=Ts[idx, sol],
+        q=Qs[idx, sol],
         candidate_index=idx,
         candidates=cands,
         visibility=A,

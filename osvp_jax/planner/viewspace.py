@@ -55,7 +55,8 @@ class Candidates:
     """Reachable candidate views: achieved camera poses T_world_cam (M, 4, 4), joint solutions q (M, 7),
     source (M,) (0 surface-normal, 1 sphere, 2 initial view); n_generated before the filter;
     q_solutions (M, S, 7) distinct collision-free IK solutions of each view's position and optical
-    axis (roll free; the first is q) and solution_valid (M, S) which of them exist."""
+    axis (roll free; the first is q), solution_valid (M, S) which of them exist and T_solutions
+    (M, S, 4, 4) the camera pose each reaches (they differ in the roll about the axis)."""
 
     T_world_cam: np.ndarray
     q: np.ndarray
@@ -63,12 +64,14 @@ class Candidates:
     n_generated: int
     q_solutions: np.ndarray | None = None
     solution_valid: np.ndarray | None = None
+    T_solutions: np.ndarray | None = None
 
-    def solutions(self) -> tuple[np.ndarray, np.ndarray]:
-        """(q_solutions (M, S, 7), solution_valid (M, S)); only q when no alternatives were kept."""
+    def solutions(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q_solutions (M, S, 7), solution_valid (M, S), T_solutions (M, S, 4, 4)); q and T_world_cam
+        alone when no alternatives were kept."""
         if self.q_solutions is None:
-            return self.q[:, None], np.ones((len(self.q), 1), bool)
-        return self.q_solutions, self.solution_valid
+            return self.q[:, None], np.ones((len(self.q), 1), bool), self.T_world_cam[:, None]
+        return self.q_solutions, self.solution_valid, self.T_solutions
 
     def __len__(self) -> int:
         return len(self.T_world_cam)
@@ -188,7 +191,11 @@ def reachable_candidates(
     usable = np.asarray(res.success) & free
     Qs, valid = distinct_solutions(q_all[found], usable[found], best[found], config.n_solutions,
                                    config.distinct_solution)  # fmt: skip
-    return Candidates(T_world_cam=T, q=q, source=src[found], n_generated=n_gen, q_solutions=Qs, solution_valid=valid)
+    flat = Qs.reshape(-1, robot.n_dof)
+    Ts = np.asarray(robot.camera_pose(flat), np.float64).reshape(Qs.shape[:2] + (4, 4)) if len(flat) else np.zeros(
+        Qs.shape[:2] + (4, 4))
+    return Candidates(T_world_cam=T, q=q, source=src[found], n_generated=n_gen, q_solutions=Qs, solution_valid=valid,
+                      T_solutions=Ts)  # fmt: skip
 
 
 def distinct_solutions(q_seeds: np.ndarray, usable: np.ndarray, first: np.ndarray, n_keep: int, tol: float):
