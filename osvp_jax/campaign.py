@@ -63,7 +63,7 @@ from pathlib import Path
 #: The metrics every trial reports (NaN when failed). Units: m, m, 1 (1 - cos), 1/m^2, m^2, m,
 #: fraction, m, count, s, s, m, m, count, count, count. clearance_m is the robot's least distance from
 #: the object (negative: it touched it); max_abs_e_dist_m the largest |e_dist| over the executed
-#: poses; n_reconfigurations the initial path's IK branch switches; n_chunks_rejected the chunks that
+#: poses after the first 10 cm of path; n_reconfigurations the initial path's IK branch switches; n_chunks_rejected the chunks that
 #: failed their check before execution; joint_limit_violations executed poses outside the limits.
 #: Campaigns recorded before a metric existed read as NaN there.
 METRIC_KEYS = (

@@ -168,7 +168,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"{outcome.object} / {args.method} / seed {args.seed}: {m['n_views']} views, path {m['path_length_m']:.2f} m, "
           f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
           f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, "
-          f"max |e_dist| {m['max_abs_e_dist_m'] * 1e3:.0f} mm, {m['n_reconfigurations']} reconfigurations, "
+          f"max |e_dist| {m['max_abs_e_dist_m'] * 1e3:.0f} mm after 10 cm, {m['n_reconfigurations']} reconfigurations, "
           f"{m['total_s']:.0f} s")  # fmt: skip
     if outcome.result.execution.stopped:
         print(f"the robot {outcome.result.execution.stopped}")

@@ -167,9 +167,19 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
     }
 
 
+SKIP_START = 0.10  # [m] of path before max_abs_e_dist counts (the initial view is the experimenter's)
+
+
+def max_abs_e_dist(p: np.ndarray, sdf, d_star: float, skip: float = SKIP_START) -> float:
+    """The largest |e_dist| [m] over the camera positions p (M, 3) after the first `skip` [m] of path."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    keep = s > skip if (s > skip).any() else np.ones(len(p), bool)
+    return float(np.abs(metrics.distance_errors(p[keep], sdf, d_star)).max())
+
+
 def path_metrics(q, T_world_cam, robot, gt: world.GroundTruth, d_star: float) -> dict:
     """The metrics of an executed path alone (joint path q (M, 7), its camera poses (M, 4, 4)): L, MDE,
-    MOE (Section V-A), the largest |e_dist| [m], and the robot's clearance from the object and the
+    MOE (Section V-A), the largest |e_dist| [m] after the first 10 cm, and the robot's clearance from the object and the
     number of poses outside the joint limits (NaN without the robot)."""
     p = np.asarray(T_world_cam)[:, :3, 3]
     clearance = violations = math.nan
@@ -179,7 +189,7 @@ def path_metrics(q, T_world_cam, robot, gt: world.GroundTruth, d_star: float) ->
         violations = int((~np.asarray(robot.within_limits(np.asarray(q), 1e-6))).sum())
     return {"path_length_m": metrics.path_length(p), "mde_m": metrics.mde(p, gt.sdf, d_star),
             "moe": metrics.moe(T_world_cam, gt.normals), "clearance_m": clearance,
-            "max_abs_e_dist_m": float(np.abs(metrics.distance_errors(p, gt.sdf, d_star)).max()),
+            "max_abs_e_dist_m": max_abs_e_dist(p, gt.sdf, d_star),
             "joint_limit_violations": violations}  # fmt: skip
 
 

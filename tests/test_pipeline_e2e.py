@@ -46,9 +46,11 @@ def test_run_writes_every_output(sphere_runs):
     phi = np.linalg.norm(np.asarray(robot.sphere_centers(tr["q"]), np.float64) - c, axis=-1) - 0.06
     clearance = (phi - np.asarray(robot.sphere_radii)).min()
     assert m["clearance_m"] == pytest.approx(clearance, abs=1e-4) and clearance > 0.0
-    # the largest |e_dist| over the executed poses, against the analytic sphere's distance
-    e = np.linalg.norm(tr["T_world_cam"][:, :3, 3] - c, axis=1) - 0.06 - m["d_star_m"]
-    assert m["max_abs_e_dist_m"] == pytest.approx(np.abs(e).max(), abs=1e-4)
+    # the largest |e_dist| after the first 10 cm of path, against the analytic sphere's distance
+    p = tr["T_world_cam"][:, :3, 3]
+    e = np.linalg.norm(p - c, axis=1) - 0.06 - m["d_star_m"]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    assert m["max_abs_e_dist_m"] == pytest.approx(np.abs(e[arc > 0.1]).max(), abs=1e-4)
     assert m["joint_limit_violations"] == 0 and bool(robot.within_limits(tr["q"], 1e-6).all())
     assert m["n_chunks_rejected"] >= 0 and m["n_reconfigurations"] >= 0 and m["stopped"] == ""
 
