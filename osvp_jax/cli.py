@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -139,8 +140,6 @@ def _positive_float(text: str) -> float:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from osvp_jax import experiment, world
 
     obj = args.object
@@ -156,6 +155,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     elif args.size is not None:
         obj = world.load_object(obj, size_m=args.size)
     out = Path(args.out)
+    _enable_cache("run", args.compile_cache)
     progress = _stage_printer(args.quiet)
     outcome = experiment.run_trial(obj, args.method, args.seed, out, _trial_config(args), progress=progress,
                                    plots=not args.no_plots)  # fmt: skip
@@ -169,7 +169,7 @@ def cmd_run(args: argparse.Namespace) -> int:
           f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
           f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, "
           f"max |e_dist| {m['max_abs_e_dist_m'] * 1e3:.0f} mm after 10 cm, {m['n_reconfigurations']} reconfigurations, "
-          f"{m['total_s']:.0f} s")  # fmt: skip
+          f"{m['total_s']:.0f} s, real-time factor {m['realtime_factor']:.2f}")  # fmt: skip
     if outcome.result.execution.stopped:
         print(f"the robot {outcome.result.execution.stopped}")
     print(f"outputs in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())))
@@ -179,7 +179,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     import functools
     import os
-    from pathlib import Path
 
     from osvp_jax import campaign, experiment
 
@@ -201,7 +200,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         seeds = list(range(args.first_seed, args.first_seed + args.trials))
         result = campaign.run_campaign(objects, methods, args.trials, args.out, trial_fn, seeds=seeds,
                                        workers=args.workers, progress=not args.quiet, retry_failed=args.retry_failed,
-                                       compile_cache_dir=args.compile_cache)  # fmt: skip
+                                       compile_cache_dir=_enable_cache("bench", args.compile_cache) or False)  # fmt: skip
     except ValueError as err:
         print(f"osvp-jax bench: {err}", file=sys.stderr)
         return 2
@@ -209,6 +208,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
     print(f"{result.n_ok} ok, {result.n_failed} failed ({result.n_run} run now, {result.n_skipped} done before); "
           f"results in {result.results_csv}")  # fmt: skip
     return 0
+
+
+def _cache_option(parser: argparse.ArgumentParser, why: str) -> None:
+    from osvp_jax.compile_cache import ENV, default_dir
+
+    parser.add_argument("--compile-cache", metavar="DIR|off",
+                        help=f"JAX's persistent compilation cache ({why}; default: ${ENV}, else "
+                             f"{str(default_dir()).replace(str(Path.home()), '~')}; 'off' disables it)")  # fmt: skip
+
+
+def _enable_cache(command: str, spec: str | None):
+    """Turn on the compilation cache of --compile-cache / $OSVP_JAX_CACHE; None if off or unusable."""
+    from osvp_jax import compile_cache
+
+    try:
+        return compile_cache.enable(spec)
+    except ValueError as err:
+        print(f"osvp-jax {command}: --compile-cache: {err}; running without it", file=sys.stderr)
+        return None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -257,6 +275,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--quiet", action="store_true", help="no progress output")
+    _cache_option(run, "a second run skips the first one's compilations")
     run.set_defaults(func=cmd_run)
 
     bench = sub.add_parser(
@@ -278,8 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", default="osvp_bench", metavar="DIR", help="output folder (default: osvp_bench)")
     bench.add_argument("--workers", type=int, default=1, metavar="N", help="trials run in parallel processes")
     bench.add_argument("--retry-failed", action="store_true", help="rerun the trials recorded as failed")
-    bench.add_argument("--compile-cache", metavar="DIR", help="JAX compilation cache the workers share "
-                       "(default: DIR/.jax_cache)")  # fmt: skip
+    _cache_option(bench, "the workers share it")
     bench.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
     bench.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
     bench.add_argument("--remeasure", action="store_true",

@@ -137,7 +137,7 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
     """Section V-A against the ground truth: L, MDE, MOE over all executed poses, PDSA over all frames,
     Chamfer (squared [m^2] as in the paper, and mean distance [m]) of the reconstruction, coverage;
     and, given the robot, its clearance from the object over all executed poses (at most
-    ExecutionConfig.interpolation_step apart in every joint; NaN without the robot)."""
+    ExecutionConfig.interpolation_step apart in every joint; NaN without the robot); realtime_factor."""
     d_star = config.pipeline.d_star
     T = result.execution.T_world_cam
     samples, _ = gt.surface_samples(config.n_surface_samples, seed=seed)
@@ -164,7 +164,15 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         "n_reconfigurations": int(result.diagnostics.get("n_reconfigurations", -1)),
         "n_chunks_rejected": int(result.execution.n_chunks_rejected),
         "joint_limit_violations": path["joint_limit_violations"],
+        "realtime_factor": realtime_factor(path["path_length_m"], config.pipeline.execution.speed,
+                                           result.timings.get("execution", math.nan)),
     }
+
+
+def realtime_factor(path_length: float, speed: float, execution_s: float) -> float:
+    """(executed path length [m] / camera speed [m/s]) / execution wall time [s]: >= 1 keeps up with the
+    camera (map updates, replanning, checks and the simulated captures included)."""
+    return path_length / speed / execution_s if execution_s > 0 else math.nan
 
 
 SKIP_START = 0.10  # [m] of path before max_abs_e_dist counts (the initial view is the experimenter's)
@@ -324,6 +332,6 @@ def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfi
 
 
 __all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "method_setup", "campaign_trial", "TrialConfig", "TrialOutcome",
-           "compute_metrics",
+           "compute_metrics", "realtime_factor",
            "path_metrics", "remeasure_campaign",
            "initial_configuration", "nan_metrics", "run_trial", "write_outputs", "write_plots"]  # fmt: skip

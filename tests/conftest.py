@@ -11,6 +11,9 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 # ../shared beside the checkout; OSVP_SHARED points elsewhere (e.g. at nothing, to check the skips).
 SHARED = Path(os.environ.get("OSVP_SHARED", REPO.parent / "shared"))
+# the CLI's persistent compilation cache stays off in tests (nothing written under ~/.cache);
+# tests/test_compile_cache.py passes its own folders
+os.environ.setdefault("OSVP_JAX_CACHE", "off")
 
 
 def shared_path(*parts: str) -> Path:

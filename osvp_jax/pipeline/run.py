@@ -180,6 +180,7 @@ def run_pipeline(
     timings["path_ik"] = time.perf_counter() - t0
     timings["planning_s"] = time.perf_counter() - t_start
 
+    _progress(progress, "execution", 0, len(q_initial))
     t0 = time.perf_counter()
     execution = execute_path(
         q_initial, robot, capture, online, observed, (prior.surface_points, prior.surface_normals), config.execution,
