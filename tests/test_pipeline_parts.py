@@ -92,6 +92,35 @@ def test_surface_sdf_matches_the_analytic_sphere_far_and_near():
     assert cos.min() > 0.9999  # grad phi points along the normal (Eq. 4)
 
 
+def _naive_surface_phi(points, normals, tau, x):
+    """The module docstring's formula with (N, P, 3) differences: an independent reference."""
+    diff = x[:, None, :] - points[None]
+    d = jnp.sqrt(jnp.sum(diff**2, axis=-1))
+    w = jax.nn.softmax(-d / tau, axis=1)
+    soft = jnp.sum(w * d, axis=1)
+    dist = jnp.min(d, axis=1) + (soft - jax.lax.stop_gradient(soft))
+    side = jnp.sum(w * jnp.einsum("pk,npk->np", normals, diff), axis=1)
+    return jnp.where(side < 0, -dist, dist)
+
+
+def test_surface_sdf_matches_the_direct_formula_and_float64_distances(x64):
+    center = np.array([0.5, 0.0, 0.1])
+    pts, nrm = _sphere_points(center, 0.06, 700)
+    pts = np.concatenate([pts, np.full((100, 3), 1e3)])  # padding far away, as current_surface adds
+    nrm = np.concatenate([nrm, np.tile([0.0, 0.0, 1.0], (100, 1))])
+    dirs = _sphere_points(np.zeros(3), 1.0, 40, seed=3)[0]
+    x = np.concatenate([center + r * dirs for r in (0.31, 0.07, 0.03)])  # outside, near, inside
+    ref = lambda x: _naive_surface_phi(jnp.asarray(pts), jnp.asarray(nrm), 0.004, x)  # noqa: E731
+    phi32 = surface_sdf(pts, nrm, tau=0.004)  # float32 arrays, evaluated in float64 here
+    phi64 = jax.tree_util.Partial(phi32.func, *(jnp.asarray(a, jnp.float64) for a in phi32.args))
+    np.testing.assert_allclose(phi64(jnp.asarray(x)), ref(jnp.asarray(x)), atol=1e-6)
+    g = jax.grad(lambda y: phi64(y).sum())(jnp.asarray(x))
+    np.testing.assert_allclose(g, jax.grad(lambda y: ref(y).sum())(jnp.asarray(x)), atol=1e-4)
+    # in float32 the distance is the float64 nearest distance to within 1 um
+    nearest = np.linalg.norm(x[:, None] - pts[None], axis=-1).min(axis=1)
+    np.testing.assert_allclose(np.abs(phi32(jnp.asarray(x, jnp.float32))), nearest, atol=1e-6)
+
+
 def test_current_surface_prefers_observed_points_over_the_prior():
     center = np.zeros(3)
     prior, prior_n = _sphere_points(center, 0.04, 2000)  # M_p: too small

@@ -25,17 +25,24 @@ import numpy as np
 from jax.tree_util import Partial
 from scipy.spatial import cKDTree
 
-from osvp_jax.replan.analytic_sdf import safe_norm
-
 FAR = 1e3  # [m] where padding points sit
 
 
-def _surface_phi(points, normals, tau, lo, hi, x):
-    d = safe_norm(x[:, None, :] - points[None])  # (N, P)
+def _surface_phi(points_c, points_sq, normals, normal_offsets, center, tau, lo, hi, x):
+    """phi of the module docstring at x (N, 3), from the points relative to `center` (P, 3), their
+    squared norms (P,), the normals (P, 3) and n_j . (s_j - center) (P,): the (N, P) distances come
+    from one matrix product (|x|^2 + |s|^2 - 2 x.s, centred so float32 keeps ~0.1 um), and the side
+    from two, so no (N, P, 3) array is formed."""
+    xc = x - center
+    hi_prec = jax.lax.Precision.HIGHEST  # no TF32 on GPUs: d^2 needs float32's mantissa
+    d2 = jnp.sum(xc * xc, axis=1)[:, None] + points_sq[None] - 2.0 * jnp.matmul(xc, points_c.T, precision=hi_prec)
+    d = jnp.sqrt(jnp.maximum(d2, 1e-12))  # (N, P)
     w = jax.nn.softmax(-d / tau, axis=1)
     soft = jnp.sum(w * d, axis=1)
     dist = jnp.min(d, axis=1) + (soft - jax.lax.stop_gradient(soft))  # value: nearest; gradient: smooth
-    side = jnp.sum(w * jnp.einsum("pk,npk->np", normals, x[:, None, :] - points[None]), axis=1)
+    # sum_j w_j n_j . (x - s_j) = (sum_j w_j n_j) . (x - c) - sum_j w_j n_j . (s_j - c)
+    side = jnp.sum(jnp.matmul(w, normals, precision=hi_prec) * xc, axis=1) - jnp.matmul(w, normal_offsets,
+                                                                                         precision=hi_prec)  # fmt: skip
     inside_box = jnp.all((x >= lo) & (x <= hi), axis=1)  # only points in the object's box can be inside it
     return jnp.where((side < 0) & inside_box, -dist, dist)
 
@@ -45,15 +52,20 @@ def surface_sdf(points, normals, tau: float = 0.005, box=None) -> Partial:
     (P, 3) (module docstring); a pytree-callable, so new points never recompile. box = (lo (3,),
     hi (3,)) [m]: a box that contains the object; outside it phi is never negative (a stray point
     with a wrong normal cannot make a far camera 'inside'). Default: unbounded."""
-    pts = jnp.asarray(points, jnp.float32)
-    nrm = jnp.asarray(normals, jnp.float32)
+    pts = np.asarray(points, np.float32)
+    nrm = np.asarray(normals, np.float32)
     if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
         raise ValueError(f"points and normals must both have shape (P, 3), got {pts.shape} and {nrm.shape}")
     if not tau > 0:
         raise ValueError(f"tau must be > 0 m, got {tau}")
-    lo, hi = (np.full(3, -np.inf), np.full(3, np.inf)) if box is None else box
-    return Partial(_surface_phi, pts, nrm, jnp.asarray(tau, jnp.float32), jnp.asarray(lo, jnp.float32),
-                   jnp.asarray(hi, jnp.float32))  # fmt: skip
+    lo, hi = (np.full(3, -np.inf), np.full(3, np.inf)) if box is None else (np.asarray(b, np.float64) for b in box)
+    real = np.abs(pts).max(axis=1) < FAR / 2 if len(pts) else np.zeros(0, bool)
+    center = (0.5 * (lo + hi) if np.all(np.isfinite(lo) & np.isfinite(hi))
+              else pts[real].mean(axis=0) if real.any() else np.zeros(3))  # fmt: skip
+    pts_c = (pts - center).astype(np.float32)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    return Partial(_surface_phi, f32(pts_c), f32(np.sum(pts_c.astype(np.float64) ** 2, axis=1)), f32(nrm),
+                   f32(np.sum(nrm * pts_c, axis=1)), f32(center), f32(tau), f32(lo), f32(hi))  # fmt: skip
 
 
 def thin(points: np.ndarray, n: int) -> np.ndarray:
