@@ -63,6 +63,7 @@ def one_run(obj: str, method: str, seed: int, log) -> dict:
         "n_frames": int(len(ex.frame_index)),
         "realtime_factor": out.metrics["realtime_factor"],
         "metrics": {k: out.metrics[k] for k in ("n_views", "path_length_m", "mde_m", "moe", "coverage")},
+        "functions": {f"{stage} | {name}": n for (stage, name), n in log.functions.most_common()},
         "_q": ex.q,
     }
 
@@ -142,6 +143,9 @@ def main(argv=None) -> int:
         print(f"{rec['label']}: execution {rec['stages'].get('execution', {}).get('wall_s', float('nan')):.1f} s "
               f"({parts}; {rec['n_waypoints']} waypoints, {rec['n_frames']} frames), real-time factor "
               f"{rec['realtime_factor']:.2f}")  # fmt: skip
+    print("most compiled in the first run (stage | function: compilations):")
+    for name, n in list(records[0]["functions"].items())[:12]:
+        print(f"  {name}: {n}")
     print(f"cached run's executed joint path bit-identical to the first: {identical}")
     meta = {"backend": jax.default_backend(), "device": str(jax.devices()[0]), "jax": jax.__version__,
             "python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine(),

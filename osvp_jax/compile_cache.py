@@ -13,6 +13,7 @@ every new program shape and is safe to delete.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 from pathlib import Path
@@ -71,7 +72,8 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
 class CompileLog:
     """Counts XLA compilations while open (a context manager), in total and per `stage` label:
     compiles (requests, persistent-cache hits included), cache_hits, compile_s (XLA compile or cache
-    read [s]) and trace_s (tracing and lowering [s]). Set `stage` to attribute what follows to it."""
+    read [s]) and trace_s (tracing and lowering [s]); functions: compiles per (stage, function name).
+    Set `stage` to attribute what follows to it."""
 
     stage: str = "-"
     compiles: int = 0
@@ -79,12 +81,14 @@ class CompileLog:
     compile_s: float = 0.0
     trace_s: float = 0.0
     per_stage: dict = dataclasses.field(default_factory=dict)
+    functions: collections.Counter = dataclasses.field(default_factory=collections.Counter)
 
     def _row(self) -> dict:
         return self.per_stage.setdefault(self.stage, {"compiles": 0, "cache_hits": 0, "compile_s": 0.0, "trace_s": 0.0})
 
-    def _on_duration(self, event: str, duration: float, **_) -> None:
+    def _on_duration(self, event: str, duration: float, **kwargs) -> None:
         if event == COMPILE_EVENT:
+            self.functions[self.stage, str(kwargs.get("fun_name", "?"))] += 1
             self.compiles += 1
             self.compile_s += duration
             row = self._row()

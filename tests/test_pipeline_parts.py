@@ -397,7 +397,7 @@ def test_replanning_over_a_horizon_corrects_the_path_ahead_before_the_camera_get
         T_i = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
         return Frame(np.zeros((2, 2), np.float32), Intrinsics(1.0, 1.0, 1.0, 1.0, 2, 2), T_i, time)
 
-    def run(window):
+    def run(window, q=q):
         rc = ReplanConfig(window=window, stride=10, iters_per_window=40,
                           energy=EnergyConfig(sphere_queries=8, normal_gradient=False))  # fmt: skip
         cfg = ExecutionConfig(replan=rc, surface_size=2048, max_gradient_norm=3.0)
@@ -409,3 +409,11 @@ def test_replanning_over_a_horizon_corrects_the_path_ahead_before_the_camera_get
     ahead = slice(40, 80)  # the waypoints 4 chunks or more after the first frame
     e_window, e_horizon = run(20)[ahead], run(60)[ahead]
     assert e_horizon.max() < 0.005 < 0.01 < e_window.mean()  # measured: 0.0 mm; 20-30 mm per chunk
+    # compilations do not grow with the number of chunks: a path of 16 chunks (same 256-waypoint
+    # bucket, same motion per chunk) reuses every program the 8-chunk run compiled
+    from osvp_jax.compile_cache import CompileLog
+
+    longer = np.asarray(robot.home, np.float64) + np.linspace(-0.4, -0.4 + 159 * 0.8 / 79, 160)[:, None] * np.eye(7)[0]
+    with CompileLog() as log:
+        run(60, longer)
+    assert log.compiles == 0, log.functions
