@@ -104,6 +104,8 @@ def solve_joint_path(
     retry_weights = dataclasses.replace(weights, smoothness=0.0)
     base = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed), config.n_retry_seeds), np.float64)
     hints = np.zeros((0, robot.n_dof)) if q_hints is None else np.asarray(q_hints, np.float64).reshape(-1, robot.n_dof)
+    if len(hints):  # copies of the last up to a multiple of 8: plans of 5-8 views share compilations
+        hints = np.concatenate([hints, np.repeat(hints[-1:], -len(hints) % 8, axis=0)])
     seeds = np.concatenate([hints, base])
     for _ in range(2):
         bad = np.flatnonzero(~good | (jumps(q) > config.max_joint_step))
