@@ -139,6 +139,30 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _natural(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def _writable(command: str, out: Path) -> bool:
+    """Create the output folder and try a file in it; False (after one line on stderr) if that fails."""
+    import tempfile
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write_test_"):
+            pass
+    except OSError as err:
+        print(f"osvp-jax {command}: --out {out}: cannot write there ({err.strerror or err})", file=sys.stderr)
+        return False
+    return True
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from osvp_jax import experiment, world
 
@@ -155,6 +179,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     elif args.size is not None:
         obj = world.load_object(obj, size_m=args.size)
     out = Path(args.out)
+    if not _writable("run", out):
+        return 2
     _enable_cache("run", args.compile_cache)
     progress = _stage_printer(args.quiet)
     outcome = experiment.run_trial(obj, args.method, args.seed, out, _trial_config(args), progress=progress,
@@ -191,6 +217,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(Path(args.out, "table.md").read_text())
         print(f"re-measured {sum(r['status'] == 'ok' for r in rows)} ok trials; results in {Path(args.out, 'results.csv')}")
         return 0
+    if not _writable("bench", Path(args.out)):
+        return 2
     try:
         objects = campaign.resolve_objects(args.objects)
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -237,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.set_defaults(debug=False)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     robot = sub.add_parser(
@@ -249,6 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     robot.add_argument("--q", type=float, nargs=7, metavar="Q", help="joint angles q1..q7 [rad] (default: home)")
     robot.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    robot.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
     robot.set_defaults(func=cmd_robot)
 
     from osvp_jax.experiment import METHODS
@@ -269,13 +299,14 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--mesh", metavar="FILE", help="a mesh file (any format trimesh reads), up axis +z, in metres")
     run.add_argument("--size", type=_positive_float, metavar="M", help="scale the object's longest extent to M metres")
     run.add_argument("--method", choices=METHODS, default="ours", help="view planner (default: ours)")
-    run.add_argument("--seed", type=int, default=0, help="initial view and all randomness (default: 0)")
+    run.add_argument("--seed", type=_natural, default=0, help="initial view and all randomness (default: 0)")
     run.add_argument("--out", default="osvp_run", metavar="DIR", help="output folder (default: osvp_run)")
     run.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
     run.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--quiet", action="store_true", help="no progress output")
     _cache_option(run, "a second run skips the first one's compilations")
+    run.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
     run.set_defaults(func=cmd_run)
 
     bench = sub.add_parser(
@@ -289,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--objects", default="toy_duck,mug,potted_plant", metavar="NAMES|DIR",
                        help="comma-separated object names, or a folder (its objects.json, else its mesh files)")  # fmt: skip
     bench.add_argument("--trials", type=int, default=3, metavar="N", help="initial views per object (default: 3)")
-    bench.add_argument("--first-seed", type=int, default=0, metavar="S",
+    bench.add_argument("--first-seed", type=_natural, default=0, metavar="S",
                        help="trial i uses seed S + i (default: 0): tune on seeds 0-1, report on 100 and up")
     bench.add_argument("--methods", default=",".join(METHODS[:3]),
                        help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(METHODS[:3])}: Table I's "
@@ -305,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "--out from their trajectories with today's metrics (PDSA, CD, coverage as recorded), and "
                        "rewrite results.csv and table.md (for a campaign recorded before a metric changed)")  # fmt: skip
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
+    bench.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
     bench.set_defaults(func=cmd_bench)
     return parser
 
@@ -321,7 +353,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print(f"osvp-jax {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as err:  # noqa: BLE001 - one line instead of a traceback, unless --debug
+        if args.debug:
+            raise
+        text = " ".join(str(err).split()) or "(no message)"
+        print(f"osvp-jax {args.command}: {type(err).__name__}: {text[:500]} (--debug shows the traceback)",
+              file=sys.stderr)  # fmt: skip
+        return 1
 
 
 if __name__ == "__main__":

@@ -71,3 +71,54 @@ def test_run_and_bench_help_and_bad_arguments(capsys, tmp_path):
     assert cli.main(["bench", "--objects", "sphere", "--methods", "ours,nbv", "--out", str(tmp_path / "b"),
                      "--quiet"]) == 2  # fmt: skip
     assert "nbv" in capsys.readouterr().err
+
+
+def test_bad_input_through_the_command_line_is_one_line_never_a_traceback(tmp_path):
+    """Each case in its own `osvp-jax` process (run at once): a non-zero exit, the argument or file
+    named on the last line of stderr, no traceback."""
+    import sys
+
+    empty = tmp_path / "empty.stl"
+    empty.write_text("")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    (tmp_path / "no_meshes").mkdir()
+    cases = {  # arguments -> what the message must name
+        ("run", "--mesh", str(tmp_path / "missing.stl")): "missing.stl",
+        ("run", "--mesh", str(empty)): "empty.stl",
+        ("run", "--size", "0"): "--size",
+        ("run", "--seed", "-1"): "--seed",
+        ("run", "--method", "nbv"): "--method",
+        ("run", "--out", str(blocker / "sub")): "--out",
+        ("bench", "--objects", str(tmp_path / "no_meshes"), "--out", str(tmp_path / "b")): "no_meshes",
+        ("bench", "--objects", "sphere", "--out", str(blocker / "sub")): "--out",
+    }
+    code = "import sys; from osvp_jax.cli import main; sys.exit(main(sys.argv[1:]))"
+    procs = {args: subprocess.Popen([sys.executable, "-c", code, *args, "--quiet"] if args[0] == "run" else
+                                    [sys.executable, "-c", code, *args], cwd=tmp_path, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)  # fmt: skip
+             for args in cases}
+    for args, proc in procs.items():
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode != 0, args
+        assert "Traceback" not in err, err
+        assert cases[args] in err.strip().splitlines()[-1], (args, err)
+
+
+def test_an_unexpected_error_is_one_line_and_debug_shows_it(capsys, monkeypatch):
+    def broken(args):
+        raise RuntimeError("something\nunexpected")
+
+    parser = cli.build_parser
+
+    def patched():
+        p = parser()
+        p._subparsers._group_actions[0].choices["robot"].set_defaults(func=broken)
+        return p
+
+    monkeypatch.setattr(cli, "build_parser", patched)
+    assert cli.main(["robot"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["osvp-jax robot: RuntimeError: something unexpected (--debug shows the traceback)"]
+    with pytest.raises(RuntimeError, match="unexpected"):
+        cli.main(["robot", "--debug"])
