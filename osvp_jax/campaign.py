@@ -60,6 +60,8 @@ import traceback
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
+from osvp_jax import files
+
 #: The metrics every trial reports (NaN when failed). Units: m, m, 1 (1 - cos), 1/m^2, m^2, m,
 #: fraction, m, count, s, s, m, m, count, count, count. clearance_m is the robot's least distance from
 #: the object (negative: it touched it); max_abs_e_dist_m the largest |e_dist| over the executed
@@ -283,19 +285,9 @@ def read_results(path: str | os.PathLike) -> list[dict]:
     return _parse_rows(data.decode("utf-8"), path)
 
 
-def _fsync_write(path: Path, text: str) -> None:
-    """Replace `path` atomically with `text` (write a temporary file, fsync, rename)."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _write_rows(path: Path, rows: Iterable[Mapping]) -> None:
     """Replace the results.csv at `path` with the header and `rows` (atomically)."""
-    _fsync_write(path, _header_line() + "".join(_format_line(r) for r in rows))
+    files.write_text(path, _header_line() + "".join(_format_line(r) for r in rows))
 
 
 def _load_for_resume(path: Path) -> tuple[list[dict], bool]:
@@ -430,7 +422,7 @@ def format_table(rows: Sequence[Mapping], *, methods: Sequence[str] | None = Non
 def write_table(rows: Sequence[Mapping], path: str | os.PathLike, *, methods=None, objects=None) -> Path:
     """Write `format_table(rows)` to `path` (atomically); return the path."""
     path = Path(path)
-    _fsync_write(path, format_table(rows, methods=methods, objects=objects))
+    files.write_text(path, format_table(rows, methods=methods, objects=objects))
     return path
 
 
@@ -439,7 +431,7 @@ def write_summary(rows: Sequence[Mapping], path: str | os.PathLike, *, methods=N
     path = Path(path)
     data = summarize(rows, methods=methods, objects=objects)
     data.update(extra or {})
-    _fsync_write(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+    files.write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
     return path
 
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from osvp_jax import metrics, world
+from osvp_jax import files, metrics, world
 from osvp_jax.frames import Frame, Intrinsics
 from osvp_jax.pipeline import PerceptionError, PipelineConfig, PipelineResult, PlanningError, plan_ours, run_pipeline
 from osvp_jax.planner import Prior, ik
@@ -258,7 +258,8 @@ def run_trial(
     try:
         scene = world.make_scene(obj)
         if out is not None and meshes:
-            scene.object_mesh_world.export(out / "object_world.ply")
+            with files.atomic_path(out / "object_world.ply") as tmp:
+                scene.object_mesh_world.export(tmp)
         robot = scene.robot
         q_start = initial_configuration(scene, robot, seed, config)
         w, h = config.pipeline.image
@@ -286,7 +287,7 @@ def campaign_trial(obj: str, method: str, seed: int, trial_dir, config: TrialCon
 
 def _write_json(path: Path, data: dict) -> None:
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in data.items()}
-    path.write_text(json.dumps(clean, indent=2) + "\n")
+    files.write_text(path, json.dumps(clean, indent=2) + "\n")
 
 
 def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config: TrialConfig, plots: bool = True,
@@ -294,15 +295,16 @@ def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config:
     """metrics.json, trajectory.npz, reconstruction.ply (and the plots) into `out`."""
     ex = result.execution
     T_init = np.asarray(robot.camera_pose(ex.q_initial), np.float64)
-    np.savez_compressed(
-        out / "trajectory.npz", q=ex.q, T_world_cam=ex.T_world_cam, waypoint_index=ex.waypoint_index,
-        initial_T_world_cam=T_init,
-        initial_q=ex.q_initial, frame_index=ex.frame_index, frame_T_world_cam=ex.frame_T_world_cam,
-        frame_time=ex.frame_time, e_dist_model=ex.e_dist_model, e_orient_model=ex.e_orient_model,
-        views_T_world_cam=result.plan.T_world_cam,
-    )  # fmt: skip
+    with files.atomic_path(out / "trajectory.npz") as tmp:
+        np.savez_compressed(
+            tmp, q=ex.q, T_world_cam=ex.T_world_cam, waypoint_index=ex.waypoint_index, initial_T_world_cam=T_init,
+            initial_q=ex.q_initial, frame_index=ex.frame_index, frame_T_world_cam=ex.frame_T_world_cam,
+            frame_time=ex.frame_time, e_dist_model=ex.e_dist_model, e_orient_model=ex.e_orient_model,
+            views_T_world_cam=result.plan.T_world_cam,
+        )  # fmt: skip
     if meshes and result.reconstruction is not None:
-        result.reconstruction.export(out / "reconstruction.ply")
+        with files.atomic_path(out / "reconstruction.ply") as tmp:
+            result.reconstruction.export(tmp)
     _write_json(out / "metrics.json", {**m, "status": "ok", "reason": "", "method": result.method,
                                        "stopped": result.execution.stopped, "diagnostics": result.diagnostics,
                                        "timings_s": result.timings, "messages": list(result.messages)})  # fmt: skip

@@ -25,6 +25,8 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
+from osvp_jax.files import atomic_path
+
 # Fig. 1's colours: the initial path turquoise, the optimized (executed) one brown.
 INITIAL_COLOR = "#1fb5b0"
 EXECUTED_COLOR = "#8b4513"
@@ -112,7 +114,8 @@ def _save(fig: Figure, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    fig.savefig(path, format="png", dpi=DPI)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=DPI)
     return path
 
 
