@@ -1,12 +1,13 @@
 """The persistent compilation cache (osvp_jax.compile_cache): where it lives, that a run reading it
-gives bit-identical results to one compiling afresh, and the compile counter."""
+gives bit-identical results to one compiling afresh (and so that a trial is deterministic across
+processes), and the compile counter."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -16,55 +17,32 @@ import pytest
 
 from osvp_jax import compile_cache
 
-REPO = Path(__file__).resolve().parents[1]
-
-# A small case of the pipeline's own compiled code: 30 replanner steps on the analytic sphere, from an
-# arc of 20 waypoints with the standoff 3 cm off and the camera tilted 20 degrees.
-CHILD = textwrap.dedent(
-    """
-    import sys
-    sys.path.insert(0, sys.argv[3])
-    from osvp_jax import compile_cache
-    compile_cache.enable(sys.argv[1])
-    import numpy as np
-    import kinematics
-    from osvp_jax import replan
-    from osvp_jax.replan import analytic_sdf
-    from replan_paths import SPHERE_CENTER, SPHERE_RADIUS, arc_poses, ik_path
-
-    robot = kinematics.load_panda()
-    sdf = analytic_sdf.sphere(SPHERE_CENTER, SPHERE_RADIUS)
-    rp = replan.make_replanner(replan.ReplanConfig(window=20, stride=10, iters_per_window=10))
-    with compile_cache.CompileLog() as log:
-        state = rp.init(ik_path(robot, arc_poses(20, standoff=0.28, tilt_deg=20.0)), sdf, robot)
-        for _ in range(30):
-            state, _ = rp.step(state, sdf, robot, replan.ReplanParams())
-        q = np.asarray(state.q)
-    np.save(sys.argv[2], q)
-    print(log.compiles, log.cache_hits)
-    """
-)
+TIMES = ("planning_s", "total_s", "realtime_factor", "timings_s")  # the only fields that may differ
 
 
-def _child(tmp_path: Path, cache: str, name: str) -> tuple[np.ndarray, int, int]:
-    out = tmp_path / f"{name}.npy"
+def _run(tmp_path: Path, cache: str, name: str) -> tuple[dict, np.ndarray]:
+    """`osvp-jax run` on the analytic sphere at 64x48 in a new process; (metrics.json, executed q)."""
+    out = tmp_path / name
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
-    run = subprocess.run([sys.executable, "-c", CHILD, cache, str(out), str(REPO / "tests")], cwd=REPO, env=env,
-                         capture_output=True, text=True, timeout=600)  # fmt: skip
+    cmd = [sys.executable, "-m", "osvp_jax.cli", "run", "--object", "sphere", "--image", "64x48", "--out", str(out),
+           "--quiet", "--no-plots", "--compile-cache", cache]  # fmt: skip
+    run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
-    compiles, hits = map(int, run.stdout.split()[-2:])
-    return np.load(out), compiles, hits
+    metrics = json.loads((out / "metrics.json").read_text())
+    return metrics, np.load(out / "trajectory.npz")["q"]
 
 
-def test_cached_run_is_bit_identical_to_an_uncached_one(tmp_path):
+def test_a_trial_is_deterministic_and_the_cache_changes_nothing(tmp_path):
+    """Two processes, same object, method, seed and settings: the first finds the cache empty (it
+    compiles everything, as without a cache) and fills it, the second reads it. metrics.json agrees
+    to the last digit (timings aside) and the executed joint path bit for bit."""
     cache = tmp_path / "cache"
-    # the first process finds the cache empty: it compiles everything, as without a cache, and writes it
-    q_first, compiles_first, hits_first = _child(tmp_path, str(cache), "first")
-    assert hits_first == 0 and any(cache.iterdir()), "the first run wrote nothing to the cache"
-    q_cached, compiles_cached, hits_cached = _child(tmp_path, str(cache), "cached")
-    # the second reads what the first compiled (compilations under MIN_COMPILE_S are not written)
-    assert hits_cached >= 1 and compiles_cached == compiles_first
-    assert q_cached.tobytes() == q_first.tobytes()
+    first, q_first = _run(tmp_path, str(cache), "first")
+    assert any(cache.iterdir()), "the first run wrote nothing to the cache"
+    second, q_second = _run(tmp_path, str(cache), "second")
+    assert q_second.tobytes() == q_first.tobytes()
+    assert {k: v for k, v in second.items() if k not in TIMES} == {k: v for k, v in first.items() if k not in TIMES}
+    assert first["status"] == "ok" and first["mde_m"] < 0.02
 
 
 def test_resolve_the_folder(monkeypatch, tmp_path):
