@@ -514,6 +514,12 @@ def _worker_init(counter, devices: tuple[str, ...], cache_dir: str | None, mem_f
             )
 
 
+#: A worker process is replaced after this many trials: XLA's CPU code of every program a process
+#: compiled stays mapped, and a process that ran ~30 trials exhausted the kernel's map limit
+#: (vm.max_map_count 65530: "LLVM ERROR: Unable to allocate section memory").
+TRIALS_PER_WORKER = 8
+
+
 class _Pool:
     """A spawn process pool whose workers are numbered 0, 1, ... (continuing after a restart)."""
 
@@ -528,6 +534,7 @@ class _Pool:
     def _new(self) -> cf.ProcessPoolExecutor:
         return cf.ProcessPoolExecutor(
             max_workers=self._workers,
+            max_tasks_per_child=TRIALS_PER_WORKER,
             mp_context=self._ctx,
             initializer=_worker_init,
             initargs=(self._counter, self._devices, self._cache_dir, self._mem_fraction),
@@ -651,7 +658,9 @@ def run_campaign(
       out_dir: the campaign's folder (created); an existing results.csv there is resumed.
       trial_fn: trial_fn(object, method, seed, trial_dir) -> dict (see the module docstring);
         picklable when workers > 1.
-      workers: trials run at once, in spawn worker processes when > 1 (1: in this process).
+      workers: trials run at once, in spawn worker processes when > 1, each replaced after
+        TRIALS_PER_WORKER trials (1: in this process, which a campaign of ~30 trials can take past
+        the kernel's memory-map limit; resume it, or use 2 or more).
       progress: show a tqdm bar (done/total, failures, ETA) on stderr.
       retry_failed: rerun the trials recorded as failed (their rows are replaced).
       devices: GPU ids to pin workers to (worker i gets devices[i % n]); None: `detect_gpus()`;
