@@ -42,3 +42,23 @@ def fake_trial(
     if obj == "b" and seed == 2 and method == "dm-osvp" and not fixed:
         raise RuntimeError("boom")
     return {"status": "ok", "reason": "", **metrics_for(obj, method, seed)}
+
+
+def main(argv: list[str]) -> None:
+    """`python -m tests.campaign_fakes OUT SLEEP_S`: the test campaign of tests/test_campaign.py
+    (objects a, b; 3 methods; 3 trials) on fake trials that take SLEEP_S each, into OUT."""
+    import functools
+    import sys
+
+    from osvp_jax.campaign import run_campaign
+
+    out, sleep_s = argv
+    trial = functools.partial(fake_trial, sleep_s=float(sleep_s))
+    run_campaign(["a", "b"], ["ours", "dm-osvp", "ma-scvp"], 3, out, trial, progress=False)
+    sys.stdout.write("complete\n")
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])

@@ -301,3 +301,41 @@ def test_detect_gpus_without_jax(tmp_path, monkeypatch):
     assert campaign.detect_gpus() == ["0", "1"]
     monkeypatch.setenv("PATH", str(tmp_path / "nowhere"))
     assert campaign.detect_gpus() == []
+
+
+def test_a_campaign_killed_at_random_moments_resumes_to_the_same_results(reference, tmp_path):
+    """SIGKILL a campaign process 20 times at random moments (between trials, inside a trial, while a
+    row or the table is written); each restart resumes, and the end equals the uninterrupted run.
+    While a process holds the folder, a second campaign there is refused."""
+    import os
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ref_out, _ = reference
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "tests.campaign_fakes", str(out), "0.5"]
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    rng = random.Random(0)
+    kills = 0
+    for _ in range(20):
+        proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(rng.uniform(0.1, 1.0))  # start-up ~0.3 s, then 0.5 s a trial: 18 trials outlast 20 kills
+        if proc.poll() is None:
+            if kills == 0 and (out / "results.csv").exists():
+                with pytest.raises(RuntimeError, match="another campaign is running"):
+                    run(out)
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.communicate(timeout=60)
+        if (out / "results.csv").exists():  # what a kill left: a readable file, no key twice
+            keys = [campaign._key(r) for r in read_results(out / "results.csv")]
+            assert len(keys) == len(set(keys)) and set(keys) <= set(PLAN)
+    assert kills >= 15, f"only {kills} of 20 runs were killed: the campaign ran faster than assumed"
+    last = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=120)
+    assert last.returncode == 0 and last.stdout.strip() == "complete", last.stderr
+    assert data_lines(out) == data_lines(ref_out)
+    assert (out / "table.md").read_text() == (ref_out / "table.md").read_text()
+    assert (out / "summary.json").read_text() == (ref_out / "summary.json").read_text()
