@@ -219,6 +219,16 @@ def test_bad_frames_are_rejected_or_skipped():
         warnings.simplefilter("error")
         assert om.update(dataclasses.replace(good[2], depth=d)).used
     assert om.map.params_finite()
+    # One valid pixel: too few for a prior (a BadFrameError that says so); an update uses or skips it, never NaN.
+    one = np.full_like(d, np.nan)
+    one[d.shape[0] // 2, d.shape[1] // 2] = good[2].depth[d.shape[0] // 2, d.shape[1] // 2]
+    one_pixel = dataclasses.replace(good[2], depth=one)
+    with pytest.raises(S.BadFrameError, match=r"1 of 1 valid pixels .* \(need \d+\)"):
+        S.fit_prior(one_pixel, CFG)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        om.update(one_pixel)
+    assert om.map.params_finite()
     with pytest.raises(ValueError, match=r"p_world must have shape \(\.\.\., 3\)"):
         om.map.phi(np.zeros((4, 2)))
     with pytest.raises(TypeError, match="Region"):
