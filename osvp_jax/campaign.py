@@ -344,6 +344,9 @@ def _group(rows: Sequence[Mapping], method: str) -> dict:
         # share of the ok trials (with the metric) whose camera was more than 5 cm off d* somewhere
         "share_far": _share(_float(r["max_abs_e_dist_m"]) for r in ok),
         "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
+        "n_violating": sum(_float(r["joint_limit_violations"]) > 0 for r in ok),  # trials with a pose outside the limits
+        "n_rejecting": sum(_float(r["n_chunks_rejected"]) > 0 for r in ok),  # trials with a chunk rejected
+        "chunks_rejected": int(math.fsum(v for r in ok if math.isfinite(v := _float(r["n_chunks_rejected"])))),
     }
 
 
@@ -409,14 +412,29 @@ def format_table(rows: Sequence[Mapping], *, methods: Sequence[str] | None = Non
     out.append("L: path length; MDE/MOE: mean distance/orientation error (Eqs. 3, 5); PDSA: surface rays per m²;")
     out.append("CD: Chamfer distance (mean squared nearest-neighbour distance, both ways).")
     sections = [("All objects", s["overall"])] + [(f"Object: {o}", s["per_object"][o]) for o in s["objects"]]
-    for title, groups in sections:
+    for i, (title, groups) in enumerate(sections):
         if not groups:
             continue
         out += ["", f"## {title}", ""]
         out += _markdown(groups, _TABLE_I)
         out += [""]
         out += _markdown(groups, _FURTHER)
+        if i == 0:
+            out += ["", "## Reliability (all objects)", ""] + _reliability(groups)
     return "\n".join(out) + "\n"
+
+
+def _reliability(groups: Mapping[str, dict]) -> list[str]:
+    """Per method: trials, failures by reason, and the ok trials in contact, with a joint-limit
+    violation, or with a chunk rejected by the pre-execution check (and how many chunks)."""
+    lines = ["| Method | trials | failed (by reason) | in contact | with limit violations | with chunks rejected (chunks) |",
+             "|---|---:|---|---:|---:|---:|"]  # fmt: skip
+    for m, g in groups.items():
+        reasons = "; ".join(f"{n} × {reason or 'no reason given'}" for reason, n in g["failure_reasons"].items())
+        cells = [_DISPLAY.get(m, m), str(g["n_ok"] + g["n_failed"]), f"{g['n_failed']}" + (f": {reasons}" if reasons else ""),
+                 str(g["n_contact"]), str(g["n_violating"]), f"{g['n_rejecting']} ({g['chunks_rejected']})"]  # fmt: skip
+        lines.append("| " + " | ".join(cell.replace("|", "/") for cell in cells) + " |")
+    return lines
 
 
 def write_table(rows: Sequence[Mapping], path: str | os.PathLike, *, methods=None, objects=None) -> Path:
