@@ -26,6 +26,8 @@ examples:
                                       objects x initial views x methods -> results.csv, table.md
   osvp-jax bench --objects ../shared/objects --trials 10 --workers 4 --out table1/
                                       Table I on the benchmark objects (resumes where it stopped)
+  osvp-jax replay osvp_run            a video of that run: the robot, the camera's path and frustum
+  osvp-jax report osvp_run            osvp_run/report.html: 3D view, error plots, metrics (run writes it too)
   osvp-jax robot                      the Panda's joint limits, camera pose and manipulability at home
   osvp-jax robot --q 0 0 0 -1.6 0 1.6 0.8 --json
                                       the same at another configuration, as JSON
@@ -185,6 +187,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = _stage_printer(args.quiet)
     outcome = experiment.run_trial(obj, args.method, args.seed, out, _trial_config(args), progress=progress,
                                    plots=not args.no_plots)  # fmt: skip
+    if outcome.status == "ok" and not args.no_report:
+        progress("report")
+        from osvp_jax import report
+        from osvp_jax.run_folder import read_run
+
+        report.run_report(read_run(out))
     progress("done")
     if outcome.status != "ok":
         print(f"osvp-jax run: the trial failed: {outcome.reason}", file=sys.stderr)
@@ -199,6 +207,38 @@ def cmd_run(args: argparse.Namespace) -> int:
     if outcome.result.execution.stopped:
         print(f"the robot {outcome.result.execution.stopped}")
     print(f"outputs in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())))
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from osvp_jax import replay  # imports no mujoco: the GL backend must be chosen first
+    from osvp_jax.run_folder import read_run
+
+    try:
+        run = read_run(args.dir)
+        config = replay.ReplayConfig(fps=args.fps, size=args.size, camera=args.camera, speedup=args.speedup)
+        if run.object_mesh is None:
+            raise ValueError(f"{args.dir}: no object_world.ply: replay a folder written by `osvp-jax run`")
+        backend = replay.select_gl_backend()
+    except (ValueError, replay.NoGLError) as err:
+        print(f"osvp-jax replay: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.dir) / replay.default_video_name()
+    n = replay.replay(run, out, config, progress=not args.quiet)
+    print(f"{out}: {n} frames at {config.fps:g} fps ({n / config.fps:.1f} s, {config.speedup:g}x the run's pace; "
+          f"MUJOCO_GL={backend})")  # fmt: skip
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from osvp_jax import report
+
+    try:
+        out = report.report(args.dir, progress=not args.quiet)
+    except ValueError as err:
+        print(f"osvp-jax report: {err}", file=sys.stderr)
+        return 2
+    print(f"{out} ({out.stat().st_size / 1e6:.1f} MB): open it in a browser; it needs no network")
     return 0
 
 
@@ -257,6 +297,10 @@ def _enable_cache(command: str, spec: str | None):
         return None
 
 
+def _debug_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="osvp-jax",
@@ -278,10 +322,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     robot.add_argument("--q", type=float, nargs=7, metavar="Q", help="joint angles q1..q7 [rad] (default: home)")
     robot.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    robot.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+    _debug_option(robot)
     robot.set_defaults(func=cmd_robot)
 
-    from osvp_jax.experiment import METHODS
+    from osvp_jax.campaign import VALID_METHODS as METHODS  # (campaign imports no mujoco: replay picks its GL first)
 
     run = sub.add_parser(
         "run",
@@ -304,9 +348,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
     run.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    run.add_argument("--no-report", action="store_true", help="skip report.html (see `osvp-jax report`)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
     _cache_option(run, "a second run skips the first one's compilations")
-    run.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+    _debug_option(run)
     run.set_defaults(func=cmd_run)
 
     bench = sub.add_parser(
@@ -336,8 +381,44 @@ def build_parser() -> argparse.ArgumentParser:
                        "--out from their trajectories with today's metrics (PDSA, CD, coverage as recorded), and "
                        "rewrite results.csv and table.md (for a campaign recorded before a metric changed)")  # fmt: skip
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
-    bench.add_argument("--debug", action="store_true", help="show the traceback of an unexpected error")
+    _debug_option(bench)
     bench.set_defaults(func=cmd_bench)
+
+    replay = sub.add_parser(
+        "replay",
+        help="render a finished run to a video: the robot, its camera's path and frustum",
+        description="Render the robot carrying out the inspection of a finished `osvp-jax run` (its --out DIR) "
+        "with MuJoCo: the robot, the table and the object, the executed camera path drawn as the camera goes, "
+        "the initial path faint, the planned views and the camera's frustum. The video's clock follows the "
+        "frames' time stamps (--speedup 1: the real pace). Needs an OpenGL backend: EGL (a GPU driver, or Mesa) "
+        "or OSMesa (Debian: apt-get install libosmesa6); MUJOCO_GL=egl|osmesa picks one. MP4 needs "
+        "imageio-ffmpeg (pip install 'osvp-jax[replay]'), else the video is a GIF.",
+    )
+    replay.add_argument("dir", metavar="DIR", help="the folder `osvp-jax run --out DIR` wrote")
+    replay.add_argument("--out", metavar="FILE", help="video file, .mp4 or .gif (default: DIR/replay.mp4, or .gif without imageio-ffmpeg)")
+    replay.add_argument("--fps", type=_positive_float, default=30.0, help="video frames per second (default: 30)")
+    replay.add_argument("--size", type=_image, default=(640, 480), metavar="WxH", help="video size (default: 640x480)")
+    replay.add_argument("--camera", choices=("fixed", "orbit"), default="fixed",
+                        help="a fixed viewpoint, or one turn around the object over the video (default: fixed)")
+    replay.add_argument("--speedup", type=_positive_float, default=1.0, metavar="X",
+                        help="play X times faster than the run's real pace (default: 1)")
+    replay.add_argument("--quiet", action="store_true", help="no progress bar")
+    _debug_option(replay)
+    replay.set_defaults(func=cmd_replay)
+
+    report = sub.add_parser(
+        "report",
+        help="write report.html: an interactive 3D view, error plots and metrics of a run or a campaign",
+        description="Write DIR/report.html, one page that opens in a browser without a network: for a run "
+        "(`osvp-jax run --out DIR`), a 3D view of the true object, the reconstruction, the initial and the "
+        "executed camera paths coloured by |e_dist|, the planned views and the robot at a waypoint you pick, "
+        "plots of the errors along the path, the metrics and the run's messages; for a campaign "
+        "(`osvp-jax bench --out DIR`), Table I and a page per trial.",
+    )
+    report.add_argument("dir", metavar="DIR", help="a run's or a campaign's output folder")
+    report.add_argument("--quiet", action="store_true", help="no progress bar")
+    _debug_option(report)
+    report.set_defaults(func=cmd_report)
     return parser
 
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -36,3 +38,24 @@ def x64():
     """Run the test body with float64 enabled."""
     with jax.enable_x64(True):
         yield
+
+
+def cli_run(out: Path, cache: Path, *extra: str) -> subprocess.CompletedProcess:
+    """`osvp-jax run` on the analytic sphere at 64x48 into `out`, in a new process, with the
+    compilation cache `cache` (fails the test if the run does)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    cmd = [sys.executable, "-m", "osvp_jax.cli", "run", "--object", "sphere", "--image", "64x48", "--out", str(out),
+           "--quiet", "--compile-cache", str(cache), *extra]  # fmt: skip
+    run = subprocess.run(cmd, cwd=out.parent, env=env, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return run
+
+
+@pytest.fixture(scope="session")
+def sphere_run(tmp_path_factory) -> tuple[Path, Path]:
+    """One small finished run (all outputs: metrics, trajectory, meshes, plots, report.html) made by
+    the CLI with an empty compilation cache it fills: (its folder, the cache folder). Shared by the
+    determinism, report and replay tests."""
+    root = tmp_path_factory.mktemp("sphere_run")
+    cli_run(root / "run", root / "cache")
+    return root / "run", root / "cache"

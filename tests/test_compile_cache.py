@@ -5,9 +5,6 @@ processes), and the compile counter."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -16,30 +13,24 @@ import numpy as np
 import pytest
 
 from osvp_jax import compile_cache
+from tests.conftest import cli_run
 
 TIMES = ("planning_s", "total_s", "realtime_factor", "timings_s")  # the only fields that may differ
 
 
-def _run(tmp_path: Path, cache: str, name: str) -> tuple[dict, np.ndarray]:
-    """`osvp-jax run` on the analytic sphere at 64x48 in a new process; (metrics.json, executed q)."""
-    out = tmp_path / name
-    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
-    cmd = [sys.executable, "-m", "osvp_jax.cli", "run", "--object", "sphere", "--image", "64x48", "--out", str(out),
-           "--quiet", "--no-plots", "--compile-cache", cache]  # fmt: skip
-    run = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
-    assert run.returncode == 0, run.stderr[-3000:]
-    metrics = json.loads((out / "metrics.json").read_text())
-    return metrics, np.load(out / "trajectory.npz")["q"]
+def _outputs(out: Path) -> tuple[dict, np.ndarray]:
+    return json.loads((out / "metrics.json").read_text()), np.load(out / "trajectory.npz")["q"]
 
 
-def test_a_trial_is_deterministic_and_the_cache_changes_nothing(tmp_path):
-    """Two processes, same object, method, seed and settings: the first finds the cache empty (it
-    compiles everything, as without a cache) and fills it, the second reads it. metrics.json agrees
-    to the last digit (timings aside) and the executed joint path bit for bit."""
-    cache = tmp_path / "cache"
-    first, q_first = _run(tmp_path, str(cache), "first")
+def test_a_trial_is_deterministic_and_the_cache_changes_nothing(sphere_run, tmp_path):
+    """Two processes, same object, method, seed and settings: the first (the shared `sphere_run`)
+    found the cache empty (it compiled everything, as without a cache) and filled it, the second
+    reads it. metrics.json agrees to the last digit (timings aside) and the executed joint path bit
+    for bit."""
+    first_dir, cache = sphere_run
     assert any(cache.iterdir()), "the first run wrote nothing to the cache"
-    second, q_second = _run(tmp_path, str(cache), "second")
+    cli_run(tmp_path / "second", cache, "--no-plots", "--no-report")
+    (first, q_first), (second, q_second) = _outputs(first_dir), _outputs(tmp_path / "second")
     assert q_second.tobytes() == q_first.tobytes()
     assert {k: v for k, v in second.items() if k not in TIMES} == {k: v for k, v in first.items() if k not in TIMES}
     assert first["status"] == "ok" and first["mde_m"] < 0.02
