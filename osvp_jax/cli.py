@@ -334,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
         "view (--seed), predict the object's SDF from that one frame, plan the fewest views that cover it, order "
         "them, follow the path while learning the real surface online and replanning every window so the camera "
         "keeps --d-star from the surface and looks along its normal. Writes DIR/metrics.json, trajectory.npz, "
-        "object_world.ply, reconstruction.ply, camera_paths.png and errors.png.",
+        "object_world.ply, reconstruction.ply, camera_paths.png, errors.png and report.html (open it in a browser).",
     )
     what = run.add_mutually_exclusive_group()
     what.add_argument("--object", default="toy_duck", metavar="NAME",
