@@ -63,10 +63,11 @@ from pathlib import Path
 from osvp_jax import files
 
 #: The metrics every trial reports (NaN when failed). Units: m, m, 1 (1 - cos), 1/m^2, m^2, m,
-#: fraction, m, count, s, s, m, m, count, count, count. clearance_m is the robot's least distance from
+#: fraction, m, count, s, s, m, m, count, count, count, 0/1. clearance_m is the robot's least distance from
 #: the object (negative: it touched it); max_abs_e_dist_m the largest |e_dist| over the executed
 #: poses after the first 10 cm of path; n_reconfigurations the initial path's IK branch switches; n_chunks_rejected the chunks that
-#: failed their check before execution; joint_limit_violations executed poses outside the limits.
+#: failed their check before execution; joint_limit_violations executed poses outside the limits;
+#: stopped_early 1 where the robot stopped before the path's end (a chunk failed its check twice).
 #: Campaigns recorded before a metric existed read as NaN there.
 METRIC_KEYS = (
     "path_length_m",
@@ -85,6 +86,7 @@ METRIC_KEYS = (
     "n_reconfigurations",
     "n_chunks_rejected",
     "joint_limit_violations",
+    "stopped_early",
 )
 #: The columns of results.csv, in order.
 COLUMNS = ("object", "method", "seed", "status", *METRIC_KEYS, "reason")
@@ -346,6 +348,7 @@ def _group(rows: Sequence[Mapping], method: str) -> dict:
         "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
         "n_violating": sum(_float(r["joint_limit_violations"]) > 0 for r in ok),  # trials with a pose outside the limits
         "n_rejecting": sum(_float(r["n_chunks_rejected"]) > 0 for r in ok),  # trials with a chunk rejected
+        "n_stopped": sum(_float(r["stopped_early"]) > 0 for r in ok),  # trials whose robot stopped before the end
         "chunks_rejected": int(math.fsum(v for r in ok if math.isfinite(v := _float(r["n_chunks_rejected"])))),
     }
 
@@ -426,13 +429,14 @@ def format_table(rows: Sequence[Mapping], *, methods: Sequence[str] | None = Non
 
 def _reliability(groups: Mapping[str, dict]) -> list[str]:
     """Per method: trials, failures by reason, and the ok trials in contact, with a joint-limit
-    violation, or with a chunk rejected by the pre-execution check (and how many chunks)."""
-    lines = ["| Method | trials | failed (by reason) | in contact | with limit violations | with chunks rejected (chunks) |",
-             "|---|---:|---|---:|---:|---:|"]  # fmt: skip
+    violation, with a chunk rejected by the pre-execution check (and how many chunks), or whose
+    robot stopped before the path's end."""
+    lines = ["| Method | trials | failed (by reason) | in contact | with limit violations | with chunks rejected (chunks) | stopped early |",
+             "|---|---:|---|---:|---:|---:|---:|"]  # fmt: skip
     for m, g in groups.items():
         reasons = "; ".join(f"{n} × {reason or 'no reason given'}" for reason, n in g["failure_reasons"].items())
         cells = [_DISPLAY.get(m, m), str(g["n_ok"] + g["n_failed"]), f"{g['n_failed']}" + (f": {reasons}" if reasons else ""),
-                 str(g["n_contact"]), str(g["n_violating"]), f"{g['n_rejecting']} ({g['chunks_rejected']})"]  # fmt: skip
+                 str(g["n_contact"]), str(g["n_violating"]), f"{g['n_rejecting']} ({g['chunks_rejected']})", str(g["n_stopped"])]  # fmt: skip
         lines.append("| " + " | ".join(cell.replace("|", "/") for cell in cells) + " |")
     return lines
 

@@ -164,6 +164,7 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         "n_reconfigurations": int(result.diagnostics.get("n_reconfigurations", -1)),
         "n_chunks_rejected": int(result.execution.n_chunks_rejected),
         "joint_limit_violations": path["joint_limit_violations"],
+        "stopped_early": 1.0 if result.execution.stopped else 0.0,
         "realtime_factor": realtime_factor(path["path_length_m"], config.pipeline.execution.speed,
                                            result.timings.get("execution", math.nan)),
     }

@@ -137,14 +137,14 @@ def test_the_reliability_section_counts_failures_contacts_violations_and_rejecte
     def row(seed, status="ok", reason="", **kw):
         return {"object": "a", "method": "ours", "seed": seed, "status": status, "reason": reason,
                 **metrics_for("a", "ours", seed), "clearance_m": 0.1, "joint_limit_violations": 0.0,
-                "n_chunks_rejected": 0.0, **kw}  # fmt: skip
+                "n_chunks_rejected": 0.0, "stopped_early": 0.0, **kw}  # fmt: skip
     rows = [row(0, clearance_m=-0.01, n_chunks_rejected=2.0), row(1, joint_limit_violations=3.0),
-            row(2, n_chunks_rejected=1.0), row(3, n_chunks_rejected=math.nan),
+            row(2, n_chunks_rejected=1.0, stopped_early=1.0), row(3, n_chunks_rejected=math.nan),
             row(4, "failed", "no IK | solution"), row(5, "failed", "no IK | solution"), row(6, "failed", "boom")]  # fmt: skip
     rows.append({**row(7), "method": "dm-osvp"})
     section = format_table(rows).split("## Reliability (all objects)\n")[1].split("\n## ")[0]
-    assert "| Ours | 7 | 3: 2 × no IK / solution; 1 × boom | 1 | 1 | 2 (3) |" in section
-    assert "| DM-OSVP | 1 | 0 | 0 | 0 | 0 (0) |" in section
+    assert "| Ours | 7 | 3: 2 × no IK / solution; 1 × boom | 1 | 1 | 2 (3) | 1 |" in section
+    assert "| DM-OSVP | 1 | 0 | 0 | 0 | 0 (0) | 0 |" in section
 
 
 def _cell(table: str, section: str, method: str, column: int) -> str:
