@@ -16,6 +16,7 @@ import dataclasses
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -214,7 +215,9 @@ def write_video(frames, path: str | os.PathLike, fps: float) -> int:
                     h, w = frame.shape[:2]
                     writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
                                                          macro_block_size=2)  # fmt: skip
-                    writer.send(None)
+                    with warnings.catch_warnings():  # JAX warns of any fork; ffmpeg's child process execs at once
+                        warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
+                        writer.send(None)
                 writer.send(np.ascontiguousarray(frame))
                 n += 1
             if writer is not None:
