@@ -21,11 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from osvp_jax.run_folder import RunFolder
+from osvp_jax.run_folder import RunFolder, frustum_corners
 
 BACKENDS = ("egl", "osmesa")
 _PROBE = "import mujoco; r = mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8); r.render(); r.close()"
-HFOV_DEG, VFOV_DEG = 54.9, 42.6  # the simulated RealSense D435's field of view (frames.Intrinsics.realsense_d435)
 
 
 class NoGLError(RuntimeError):
@@ -135,8 +134,7 @@ def _sphere(scn, p, radius: float, rgba) -> None:
 
 def _frustum(scn, T: np.ndarray, depth: float, rgba) -> None:
     """The camera's viewing pyramid (optical axis +z, x right, y down) to `depth` metres."""
-    x, y = depth * np.tan(np.radians(HFOV_DEG) / 2), depth * np.tan(np.radians(VFOV_DEG) / 2)
-    corners = [T[:3, :3] @ np.array([sx * x, sy * y, depth]) + T[:3, 3] for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    corners = frustum_corners(T, depth)
     for k in range(4):
         _capsule(scn, T[:3, 3], corners[k], 0.0015, rgba)
         _capsule(scn, corners[k], corners[(k + 1) % 4], 0.0015, rgba)

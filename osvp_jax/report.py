@@ -12,18 +12,17 @@ page; the trial pages share one plotly.min.js in the campaign folder.
 from __future__ import annotations
 
 import html
-import math
 import os
 from pathlib import Path
 
 import numpy as np
 
 from osvp_jax import files, metrics
-from osvp_jax.run_folder import RunFolder, read_run
+from osvp_jax.plots import arc_length
+from osvp_jax.run_folder import RunFolder, frustum_corners, read_run
 
 E_DIST_MAX = 0.05  # [m] the top of the colour scale of |e_dist|
 N_ROBOT_POSES = 24  # waypoints the robot slider offers
-_HFOV, _VFOV = math.radians(54.9), math.radians(42.6)  # the simulated camera's field of view (for the frusta)
 
 _STYLE = """body{font-family:system-ui,sans-serif;margin:1.5em;max-width:1200px;color:#222}
 table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #ccc;padding:3px 8px;font-size:13px}
@@ -31,17 +30,11 @@ th{background:#f3f3f3}td.num{text-align:right;font-variant-numeric:tabular-nums}
 ul.messages{font-size:13px}"""
 
 
-def _arc(p):
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-
-
 def _frusta(T_views: np.ndarray, depth: float = 0.05):
     """x, y, z lines (None-separated) of a viewing pyramid per view."""
-    x, y = depth * math.tan(_HFOV / 2), depth * math.tan(_VFOV / 2)
     pts = []
     for T in T_views:
-        c = [T[:3, :3] @ np.array([sx * x, sy * y, depth]) + T[:3, 3] for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-        o = T[:3, 3]
+        c, o = frustum_corners(T, depth), T[:3, 3]
         for k in range(4):
             pts += [o, c[k], c[(k + 1) % 4], None]
     xs = [None if p is None else p[0] for p in pts]
@@ -61,7 +54,7 @@ def path_errors(run: RunFolder) -> dict | None:
     d_star = float(run.metrics.get("d_star_m") or 0.25)
     out = {}
     for name, T in (("initial", run.T_initial), ("executed", run.T_world_cam)):
-        out[name] = {"arc": _arc(T[:, :3, 3]), "e_dist": metrics.distance_errors(T[:, :3, 3], gt.sdf, d_star),
+        out[name] = {"arc": arc_length(T[:, :3, 3]), "e_dist": metrics.distance_errors(T[:, :3, 3], gt.sdf, d_star),
                      "e_orient": metrics.orientation_errors(T, gt.normals)}  # fmt: skip
     return out
 

@@ -17,6 +17,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from osvp_jax.frames import Intrinsics
+from osvp_jax.plots import arc_length
+
 DEFAULT_SPEED = 0.1  # [m/s] the camera speed assumed where a run has fewer than two frames
 
 
@@ -38,7 +41,7 @@ class RunFolder:
 
     def arc_length(self) -> np.ndarray:
         """(P,) camera distance travelled up to each executed pose [m]."""
-        return _arc(self.T_world_cam[:, :3, 3])
+        return arc_length(self.T_world_cam[:, :3, 3])
 
     def pose_times(self) -> np.ndarray:
         """(P,) time of each executed pose [s], from the frames' time stamps: interpolated between
@@ -58,8 +61,13 @@ class RunFolder:
         return t - min(t[0], 0.0)
 
 
-def _arc(p: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+def frustum_corners(T_world_cam: np.ndarray, depth: float) -> np.ndarray:
+    """(4, 3) world corners, at `depth` [m] along the optical axis (+z; x right, y down), of the
+    simulated camera's field of view (`Intrinsics.realsense_d435`, the same at every image size)."""
+    intr = Intrinsics.realsense_d435()
+    x, y = depth * 0.5 * intr.width / intr.fx, depth * 0.5 * intr.height / intr.fy
+    corners = np.array([[sx * x, sy * y, depth] for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    return corners @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
 
 
 def read_run(path, object_mesh: trimesh.Trimesh | None = None) -> RunFolder:
