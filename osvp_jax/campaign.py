@@ -67,8 +67,9 @@ from osvp_jax import files
 #: the object (negative: it touched it); max_abs_e_dist_m the largest |e_dist| over the executed
 #: poses after the first 10 cm of path; n_reconfigurations the initial path's IK branch switches; n_chunks_rejected the chunks that
 #: failed their check before execution; joint_limit_violations executed poses outside the limits;
-#: stopped_early 1 where the robot stopped before the path's end (a chunk failed its check twice).
-#: Campaigns recorded before a metric existed read as NaN there.
+#: stopped_early 1 where the robot stopped before the path's end (a chunk failed its check twice);
+#: coverage_estimate the planner's own estimate of coverage at the end (no ground truth, see
+#: pipeline.online_views). Campaigns recorded before a metric existed read as NaN there.
 METRIC_KEYS = (
     "path_length_m",
     "mde_m",
@@ -87,16 +88,17 @@ METRIC_KEYS = (
     "n_chunks_rejected",
     "joint_limit_violations",
     "stopped_early",
+    "coverage_estimate",
 )
 #: The columns of results.csv, in order.
 COLUMNS = ("object", "method", "seed", "status", *METRIC_KEYS, "reason")
 #: The methods of Table I: ours and the two baselines (as their papers describe them: straight paths,
 #: images at the views), then the ablations: the paper's sliding window of 20, our initial path
 #: executed as planned, and the baselines joined by our SLERP path with video capture.
-VALID_METHODS = ("ours", "dm-osvp", "ma-scvp", "ours-paper", "ours-no-replan", "dm-osvp-video", "ma-scvp-video")
+VALID_METHODS = ("ours", "dm-osvp", "ma-scvp", "ours-online", "ours-paper", "ours-no-replan", "dm-osvp-video", "ma-scvp-video")
 STATUSES = ("ok", "failed")
 
-_DISPLAY = {"ours": "Ours", "dm-osvp": "DM-OSVP", "ma-scvp": "MA-SCVP", "ours-paper": "Ours, paper's window (20)",
+_DISPLAY = {"ours": "Ours", "ours-online": "Ours + online views", "dm-osvp": "DM-OSVP", "ma-scvp": "MA-SCVP", "ours-paper": "Ours, paper's window (20)",
             "ours-no-replan": "Ours without replanning", "dm-osvp-video": "DM-OSVP, our path and video",
             "ma-scvp-video": "MA-SCVP, our path and video"}
 # Table I's columns (the paper prints CD's unit as m^-2; CD as defined is a mean squared distance, m^2).
@@ -110,6 +112,7 @@ _TABLE_I = (
 _FURTHER = (
     ("chamfer_m", "CD (distance) [m]"),
     ("coverage", "coverage"),
+    ("coverage_estimate", "est. coverage"),
     ("clearance_m", "clearance [m]"),
     ("n_contact", "in contact"),
     ("share_far", "max abs(e_dist) > 5 cm"),

@@ -67,13 +67,15 @@ def method_setup(method: str, config: PipelineConfig) -> tuple[Callable, bool, P
     (their papers), or by our path with video capture (the "-video" ablations); "ours-paper" replans
     with the paper's sliding window of 20; "ours-no-replan" executes the initial path as planned."""
     from osvp_jax import baselines
-    from osvp_jax.pipeline import ExecutionConfig
+    from osvp_jax.pipeline import ExecutionConfig, OnlineViewsConfig
 
     ex = config.execution
     rest = {f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"}
     paper_ex = ExecutionConfig.paper(**rest)
     table = {
         "ours": (plan_ours, True, config),
+        "ours-online": (plan_ours, True, dataclasses.replace(config, online_views=config.online_views or
+                                                             OnlineViewsConfig())),
         "ours-paper": (plan_ours, True, dataclasses.replace(config, execution=paper_ex)),
         "ours-no-replan": (plan_ours, False, config),
         "dm-osvp": (baselines.plan_dm_osvp, False, dataclasses.replace(config, join="straight", capture="views")),
@@ -156,7 +158,7 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         "chamfer_m": float(chamfer_m),
         "coverage": metrics.coverage(samples, result.cloud, config.coverage_radius),
         "clearance_m": path["clearance_m"],
-        "n_views": int(result.plan.n_views),
+        "n_views": int(result.plan.n_views) + int(result.diagnostics.get("n_online_views", 0)),
         "planning_s": float(result.timings["planning_s"]),
         "total_s": float(result.timings["total_s"]),
         "d_star_m": float(d_star),
@@ -165,6 +167,7 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         "n_chunks_rejected": int(result.execution.n_chunks_rejected),
         "joint_limit_violations": path["joint_limit_violations"],
         "stopped_early": 1.0 if result.execution.stopped else 0.0,
+        "coverage_estimate": float(result.diagnostics.get("coverage_estimate", math.nan)),
         "realtime_factor": realtime_factor(path["path_length_m"], config.pipeline.execution.speed,
                                            result.timings.get("execution", math.nan)),
     }

@@ -31,7 +31,7 @@ from osvp_jax.planner import (
     sphere_avoiding_distances,
 )
 from osvp_jax.planner.ordering import path_cost
-from osvp_jax.planner.viewspace import look_at_rotation
+from osvp_jax.planner.viewspace import SOURCE_SURFACE, look_at_rotation
 
 SMALL = PlannerConfig(
     view_space=ViewSpaceConfig(n_surface_views=24, n_sphere_views=16, n_seeds=6),
@@ -270,6 +270,26 @@ def test_bunny_plan_coverage_adds_up(robot):
     assert bool(robot.within_limits(plan.q).all())
 
 
+def test_plan_for_targets_covers_them_with_views_from_them(robot):
+    """Online views: only the target points (the bunny's far side from home) are covered; the normal-offset
+    candidates come from them, and the other points still occlude."""
+    prior = _bunny_prior()
+    home = np.asarray(robot.camera_pose(robot.home), np.float64)[:3, 3]
+    targets = (prior.surface_points - prior.center) @ (prior.center - home) > 0.0
+    plan = plan_views(prior, robot, np.asarray(robot.home), SMALL, targets=targets)
+    assert plan.visibility.shape[1] == targets.sum() and plan.n_views >= 2, plan.messages
+    seen = _independent_visibility(plan.T_world_cam, prior, SMALL.visibility)[targets]
+    coverable = np.asarray(plan.visibility.sum(0)).ravel() > 0
+    assert (seen & coverable).sum() / coverable.sum() == pytest.approx(plan.coverage, abs=0.01)
+    surface = plan.candidates.source == SOURCE_SURFACE  # normal offsets, each at d* from a target point
+    T = plan.candidates.T_world_cam[surface]
+    aim = T[:, :3, 3] + SMALL.view_space.standoff * T[:, :3, 2]  # the point d* ahead on the optical axis
+    d = np.linalg.norm(aim[:, None] - prior.surface_points[None], axis=2)
+    assert len(aim) and targets[d.argmin(axis=1)].all() and d.min(axis=1).max() < 0.005
+    with pytest.raises(ValueError, match="targets"):
+        plan_views(prior, robot, np.asarray(robot.home), SMALL, targets=targets[:-1])
+
+
 def test_bad_input_fallbacks(robot):
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.06)
     empty = Prior(np.zeros((0, 3)), np.zeros((0, 3)), trimesh.Trimesh(), np.array([0.55, 0.0, 0.1]))
@@ -401,7 +421,7 @@ def test_straight_segments_go_around_the_sphere_as_the_baselines_edge_cost():
     sphere_avoiding_distances (straight where the segment misses the sphere, tangent + arc + tangent
     where it would cut it), it never enters the sphere, and the camera looks at the centre."""
     from osvp_jax.path import straight_segments
-    from osvp_jax.planner.viewspace import look_at_rotation
+    from osvp_jax.planner.viewspace import SOURCE_SURFACE, look_at_rotation
 
     c, rho = np.array([0.55, 0.0, 0.1]), 0.12
     P = c + np.array([[0.3, 0.0, 0.0], [-0.3, 0.05, 0.1], [-0.1, 0.35, 0.2]])  # opposite sides, then a miss

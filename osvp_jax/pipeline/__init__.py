@@ -4,13 +4,15 @@ windowed execution with online mapping and replanning. The world is read only th
 """
 
 from osvp_jax.pipeline.blend import current_surface, surface_sdf
-from osvp_jax.pipeline.config import ExecutionConfig, PerceptionConfig, PipelineConfig
+from osvp_jax.pipeline.config import ExecutionConfig, OnlineViewsConfig, PerceptionConfig, PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path, padded_length
+from osvp_jax.pipeline.online_views import SurfaceEstimate, add_views, surface_estimate
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_points, object_region, prior_from_map
 from osvp_jax.pipeline.run import PlanContext, PlanFn, PlanningError, PipelineResult, plan_ours, run_pipeline
 
 __all__ = [
-    "Capture", "Execution", "ExecutionConfig", "ObservedPoints", "PerceptionConfig", "PerceptionError",
+    "Capture", "Execution", "ExecutionConfig", "ObservedPoints", "OnlineViewsConfig", "SurfaceEstimate", "add_views",
+    "surface_estimate", "PerceptionConfig", "PerceptionError",
     "PipelineConfig", "PipelineResult", "PlanContext", "PlanFn", "PlanningError", "current_surface", "execute_path",
     "object_points", "object_region", "padded_length", "plan_ours", "prior_from_map", "run_pipeline", "surface_sdf",
 ]  # fmt: skip

@@ -80,6 +80,31 @@ class ExecutionConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class OnlineViewsConfig:
+    """When and how far views are added online (`osvp_jax.pipeline.online_views`)."""
+
+    target_coverage: float = 0.95  # no more views once the estimated coverage reaches this
+    max_rounds: int = 3  # planning rounds after the planned path
+    max_views: int = 8  # views added in all rounds together
+    max_extra_path: float = 0.3  # camera path the added views may take, as a share of the planned path's length
+    observed_radius: float = 0.01  # [m] a point of S this close to an observed point is observed
+    frontier_reach: float = 0.04  # [m] M_c's surface this close to an observed point is frontier
+    voxel: float = 0.008  # [m] voxels in which coverage is counted
+    min_unobserved: int = 8  # voxels: fewer unobserved ones end the rounds
+
+    def __post_init__(self):
+        if not 0 < self.target_coverage <= 1:
+            raise ValueError(f"OnlineViewsConfig.target_coverage must be in (0, 1], got {self.target_coverage!r}")
+        for name in ("max_rounds", "max_views", "min_unobserved"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise ValueError(f"OnlineViewsConfig.{name} must be an int >= 0, got {v!r}")
+        for name in ("max_extra_path", "observed_radius", "frontier_reach", "voxel"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"OnlineViewsConfig.{name} must be > 0, got {getattr(self, name)!r}")
+
+
+@dataclasses.dataclass(frozen=True)
 class PipelineConfig:
     """Everything one run needs. `image` is (width, height) of the depth frames the planner asks for."""
 
@@ -106,6 +131,7 @@ class PipelineConfig:
     # None: the linear joint-space bridges
     bridge: BridgeConfig | None = BridgeConfig()
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
+    online_views: OnlineViewsConfig | None = None  # views added online for unobserved surface; None: the planned ones only
 
     def __post_init__(self):
         if not self.d_star > 0:

@@ -19,9 +19,10 @@ import trimesh
 
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
-from osvp_jax.path import JointPath, PosePath, avoided_radius, bridge_jumps, densify, look_at_bridges, straight_segments
-from osvp_jax.path import count_jumps, false_runs, solve_joint_path
-from osvp_jax.pipeline.config import PipelineConfig
+from osvp_jax.path import JointPath, PosePath, count_jumps
+from osvp_jax.pipeline.config import OnlineViewsConfig, PipelineConfig
+from osvp_jax.pipeline.online_views import add_views, surface_estimate
+from osvp_jax.pipeline.views_path import PlanningError, path_through_views
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.frames import backproject
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_mask, object_region, prior_from_map
@@ -29,10 +30,6 @@ from osvp_jax.pipeline.blend import surface_sdf
 from osvp_jax.pipeline.perception import mirrored_points, segmented
 from osvp_jax.planner import Prior, ViewPlan, plan_views
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior, observed_part
-
-
-class PlanningError(RuntimeError):
-    """The views could not be joined into an executable path (the trial fails with this reason)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -85,16 +82,6 @@ class PipelineResult:
     diagnostics: dict = dataclasses.field(default_factory=dict)
 
 
-def join_views(plan: ViewPlan, prior: Prior, config: PipelineConfig) -> PosePath:
-    """The dense poses through the plan's views: SLERP about the centre (Sec. IV-C, `config.join ==
-    "slerp"`) or the baselines' straight segments, around the sphere of radius sqrt(2) x the prior's
-    largest half-extent where a segment would cut it ("straight")."""
-    if config.join == "slerp":
-        return densify(plan.T_world_cam, plan.center, config.interpolation)
-    radius = avoided_radius(prior.surface_points, prior.radius)
-    return straight_segments(plan.T_world_cam, plan.center, radius, config.interpolation.spacing)
-
-
 def _progress(progress, stage, done=None, total=None):
     if progress is not None:
         progress(stage, done, total)
@@ -121,9 +108,14 @@ def run_pipeline(
     timings: dict = {}
     messages: list[str] = []
     t_start = time.perf_counter()
+    frames: list[Frame] = []  # every frame taken (free-space carving of the coverage estimate)
+
+    def recorded(q, t):
+        frames.append(capture(q, t))
+        return frames[-1]
 
     _progress(progress, "initial frame")
-    frame0 = capture(q_start, 0.0)
+    frame0 = recorded(q_start, 0.0)
     spheres = (np.asarray(robot.sphere_centers(q_start)), np.asarray(robot.sphere_radii))
     object_frame = segmented(frame0, object_mask(frame0, pc, spheres))
     visible = backproject(object_frame)[0]
@@ -147,7 +139,7 @@ def run_pipeline(
 
     _progress(progress, "view planning")
     t0 = time.perf_counter()
-    plan = plan_fn(PlanContext(prior, robot, q_start, config, capture, online, observed))
+    plan = plan_fn(PlanContext(prior, robot, q_start, config, recorded, online, observed))
     messages += list(plan.messages)
     timings["view_planning"] = time.perf_counter() - t0
     if plan.n_views < 2:
@@ -155,21 +147,9 @@ def run_pipeline(
 
     _progress(progress, "initial path")
     t0 = time.perf_counter()
-    poses = join_views(plan, prior, config)
-    if len(poses) > config.max_waypoints:
-        raise PlanningError(f"the initial path has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
-                            "raise the interpolation spacing")  # fmt: skip
-    joint_path = solve_joint_path(robot, poses, q_start, config.joint_path, q_hints=plan.q, q_views=plan.q)
-    if not joint_path.ok:
-        messages.append(f"initial path IK: {joint_path.message}")
-    if joint_path.success.mean() < 0.5:
-        raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
-    q_initial, original = bridge_jumps(joint_path.q, config.max_joint_step)
-    if config.bridge is not None:
-        q_initial, original = look_at_bridges(robot, q_initial, original, plan.center, pc.table_height,
-                                              config.max_joint_step, config.bridge)  # fmt: skip
-    if len(q_initial) > len(joint_path.q):
-        messages.append(f"{len(q_initial) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
+    views_path = path_through_views(robot, plan, prior, q_start, config)
+    poses, joint_path, q_initial, original = views_path.poses, views_path.joint_path, views_path.q, views_path.original
+    messages += [f"initial {m}" if m.startswith("path IK") else m for m in views_path.messages]
     phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.execution.surface_tau,
                             box=(region.lo, region.hi))
     p_initial = np.asarray(robot.camera_pose(q_initial))[:, :3, 3]
@@ -183,13 +163,23 @@ def run_pipeline(
     _progress(progress, "execution", 0, len(q_initial))
     t0 = time.perf_counter()
     execution = execute_path(
-        q_initial, robot, capture, online, observed, (prior.surface_points, prior.surface_normals), config.execution,
+        q_initial, robot, recorded, online, observed, (prior.surface_points, prior.surface_normals), config.execution,
         d_star=config.d_star, table_height=pc.table_height, replan=replan,
         capture_at=np.flatnonzero(original)[poses.view_index] if config.capture == "views" else None,
         progress=None if progress is None else (lambda d, n: progress("execution", d, n)),
     )  # fmt: skip
     messages += list(execution.messages)
     timings["execution"] = time.perf_counter() - t0
+    if config.online_views is not None:
+        _progress(progress, "online views")
+        t0 = time.perf_counter()
+        more = add_views(execution, robot, recorded, online, observed, prior, frames, config, config.online_views,
+                         replan=replan)  # fmt: skip
+        execution = more.execution
+        messages += list(more.messages)
+        timings["online_views"] = time.perf_counter() - t0
+        timings["execution"] += more.execute_s
+        diagnostics.update(n_online_views=more.n_views, online_path_m=more.path_length)
 
     _progress(progress, "reconstruction")
     t0 = time.perf_counter()
@@ -200,6 +190,10 @@ def run_pipeline(
     except ValueError as err:
         recon = None
         messages.append(f"M_c has no surface to mesh: {err}")
+    estimate = surface_estimate((observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), recon, frames,
+                                config.online_views or OnlineViewsConfig(), config.execution.carve_margin,
+                                pc.table_height)  # fmt: skip
+    diagnostics["coverage_estimate"] = estimate.coverage
     if recon is not None and config.reconstruction_radius is not None:
         recon = observed_part(recon, cloud, config.reconstruction_radius)
         if len(recon.faces) == 0:

@@ -85,9 +85,12 @@ def with_initial_view(robot: Robot, q_start: np.ndarray, cands: Candidates) -> C
 
 
 def plan_views(
-    prior: Prior, robot: Robot, q_start, config: PlannerConfig = PlannerConfig(), weights: ik.IKWeights | None = None
+    prior: Prior, robot: Robot, q_start, config: PlannerConfig = PlannerConfig(), weights: ik.IKWeights | None = None,
+    targets: np.ndarray | None = None,
 ) -> ViewPlan:
-    """Plan V* for the prior M_p, starting at the robot configuration q_start (7,) [rad]."""
+    """Plan V* for the prior M_p, starting at the robot configuration q_start (7,) [rad]. targets
+    (bool (N,) over M_p's surface points; None: all): the points to cover; the others still occlude
+    and are kept clear of (the views added online for unobserved surface)."""
     check_q(robot, q_start, name="q_start", single=True)  # shape (7,), finite
     q_start = np.asarray(q_start, np.float64)
     if not bool(robot.within_limits(q_start, 1e-6)):
@@ -101,7 +104,11 @@ def plan_views(
         vs = dataclasses.replace(vs, n_surface_views=0, n_sphere_views=max(vs.n_sphere_views, 16))
 
     t0 = time.perf_counter()
-    cands = with_initial_view(robot, q_start, reachable_candidates(robot, prior, vs, weights))
+    if targets is not None:
+        targets = np.asarray(targets, bool)
+        if targets.shape != (prior.n_points,):
+            raise ValueError(f"targets must be a bool mask of shape ({prior.n_points},), got {targets.shape}")
+    cands = with_initial_view(robot, q_start, reachable_candidates(robot, prior, vs, weights, targets))
     timings["view_space"] = time.perf_counter() - t0
     n_reach = len(cands) - 1
     if n_reach == 0:
@@ -111,6 +118,8 @@ def plan_views(
 
     t0 = time.perf_counter()
     A = visibility_matrix(cands.T_world_cam, prior, config.visibility)
+    if targets is not None:
+        A = A[:, np.flatnonzero(targets)].tocsr()
     timings["visibility"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -116,12 +116,16 @@ def fibonacci_directions(n: int, hemisphere: bool) -> np.ndarray:
     return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=1)
 
 
-def generate_candidates(prior: Prior, config: ViewSpaceConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def generate_candidates(
+    prior: Prior, config: ViewSpaceConfig, targets: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unfiltered candidates: positions p_world (M, 3), rotations R_world_cam (M, 3, 3), source (M,).
-    Candidates whose camera would be below table_height + min_camera_height are dropped."""
+    The normal-offset ones come from the surface points `targets` (bool (N,); None: all). Candidates
+    whose camera would be below table_height + min_camera_height are dropped."""
     ps, zs, src = [], [], []
-    if prior.n_points and config.n_surface_views:
-        idx = farthest_point_indices(prior.surface_points, config.n_surface_views)
+    pool = np.arange(prior.n_points) if targets is None else np.flatnonzero(targets)
+    if len(pool) and config.n_surface_views:
+        idx = pool[farthest_point_indices(prior.surface_points[pool], config.n_surface_views)]
         n = prior.surface_normals[idx]
         ps.append(prior.surface_points[idx] + config.standoff * n)
         zs.append(-n)
@@ -159,12 +163,15 @@ def robot_collision_free(
 
 
 def reachable_candidates(
-    robot: Robot, prior: Prior, config: ViewSpaceConfig, weights: ik.IKWeights | None = None
+    robot: Robot, prior: Prior, config: ViewSpaceConfig, weights: ik.IKWeights | None = None,
+    targets: np.ndarray | None = None,
 ) -> Candidates:
-    """Generate the candidates and keep the reachable ones, each with its IK solution (nearest to
-    home among the collision-free converged seeds) and its achieved pose (FK of that solution)."""
+    """Generate the candidates (normal offsets from the surface points `targets`, see
+    `generate_candidates`) and keep the reachable ones, each with its IK solution (nearest to home
+    among the collision-free converged seeds) and its achieved pose (FK of that solution); the
+    collision check uses all of M_p's surface points."""
     weights = weights if weights is not None else ik.IKWeights()
-    p, R, src = generate_candidates(prior, config)
+    p, R, src = generate_candidates(prior, config, targets)
     n_gen = len(p)
     if n_gen == 0:
         return Candidates(np.zeros((0, 4, 4)), np.zeros((0, robot.n_dof)), np.zeros(0, int), 0)

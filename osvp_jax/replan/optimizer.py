@@ -192,7 +192,9 @@ def _make_step(config: ReplanConfig, optimizer: optax.GradientTransformation):
     def step(state: ReplanState, sdf, robot: Robot, params: ReplanParams):
         q = state.q
         n_wp = q.shape[0]
-        start = state.start
+        # a start outside [0, N - w] (set by a caller) is clamped as lax.dynamic_slice clamps the window,
+        # so that the frozen and fix_endpoints masks (and StepInfo.start) name the waypoints it optimizes
+        start = jnp.clip(state.start, 0, n_wp - w).astype(jnp.int32)
         g, energy, parts, in_ns = window_gradient(q, start, sdf, robot, params, config)
         index = start + jnp.arange(w)
         # waypoints flagged in params.frozen (default: none) are not moved

@@ -188,7 +188,7 @@ def check_frame(frame: Frame, name: str = "frame") -> None:
         raise BadFrameError(f"{name}.T_world_cam's rotation is not orthonormal")
     valid = frame.valid()
     if not valid.any():
-        raise BadFrameError(f"{name}.depth has no valid pixel (all {valid.size} are 0, NaN or inf)")
+        raise BadFrameError(f"{name}.depth has no valid pixel (all {valid.size} are 0, negative, NaN or inf)")
 
 
 def _ray_box(o, d, lo, hi):

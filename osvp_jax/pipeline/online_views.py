@@ -1,0 +1,228 @@
+"""Views planned online for surface that the one-frame prior missed (beyond the paper, Sec. IV-C's
+planner run again on what the camera has learnt), and the planner's own coverage estimate.
+
+The current surface estimate S, without ground truth:
+
+    S = observed points  U  prior points that no frame carved and no observed point replaced
+        U  frontier: M_c's surface within `frontier_reach` of an observed point, farther than
+           `observed_radius` from all of them, and not carved by any frame
+
+(the frontier is the map's continuation of the observed surface into space no ray has reached:
+where a leaf or an edge goes on past what the camera saw). A point of S is observed when an observed
+point lies within `observed_radius`; the estimated coverage is the share of S's voxels (`voxel`)
+that hold an observed point.
+
+After the planned path, while the estimate is below `target_coverage` and the view and path budgets
+last, the global planner (view space, visibility, set cover, order) is run on S with the unobserved
+points as the only ones to cover, starting at the current view; the new views are joined by the
+same path and IK and executed with the same replanning, so M_c and the observed points keep growing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from kinematics.model import Robot
+from osvp_jax.frames import Frame
+from osvp_jax.pipeline.config import OnlineViewsConfig, PipelineConfig
+from osvp_jax.pipeline.execute import Capture, Execution, execute_path
+from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints
+from osvp_jax.pipeline.views_path import PlanningError, path_through_views
+from osvp_jax.planner import Prior, plan_views
+from osvp_jax.sdf import OnlineMap
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SurfaceEstimate:
+    """S of the module docstring: points (N, 3) [m], outward normals (N, 3), observed (N,) bool;
+    coverage (observed voxels / voxels of S, counted in voxels of `voxel` [m]), n_frontier (points of
+    S from M_c's frontier)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    observed: np.ndarray
+    coverage: float
+    n_frontier: int
+    voxel: float
+
+    @property
+    def n_unobserved_voxels(self) -> int:
+        """Voxels of S that hold no observed point."""
+        if not len(self.points):
+            return 0
+        seen = {tuple(k) for k in _voxels(self.points[self.observed], self.voxel)}
+        return sum(tuple(k) not in seen for k in _voxels(self.points[~self.observed], self.voxel))
+
+
+def _voxels(points: np.ndarray, voxel: float) -> np.ndarray:
+    return np.unique(np.floor(np.asarray(points) / voxel).astype(np.int64), axis=0)
+
+
+def _carved(points: np.ndarray, frames: list[Frame], margin: float) -> np.ndarray:
+    carving = FreeSpaceCarving(points, margin)
+    for frame in frames:
+        carving.add(frame)
+    return carving.free
+
+
+def surface_estimate(
+    observed: tuple[np.ndarray, np.ndarray], prior_surface: tuple[np.ndarray, np.ndarray],
+    map_mesh: trimesh.Trimesh | None, frames: list[Frame], config: OnlineViewsConfig, carve_margin: float = 0.015,
+    table_height: float = 0.0,
+) -> SurfaceEstimate:  # fmt: skip
+    """S and its estimated coverage (module docstring) from the observed points and their normals,
+    M_p's surface points and normals ((P, 3) [m] each), M_c's marching-cubes mesh (None: no
+    frontier) and the frames taken so far (free-space carving)."""
+    obs_p, obs_n = (np.asarray(a, np.float64).reshape(-1, 3) for a in observed)
+    tree = cKDTree(obs_p) if len(obs_p) else None
+
+    def near_observed(points, radius):
+        if tree is None or len(points) == 0:
+            return np.zeros(len(points), bool)
+        return np.isfinite(tree.query(points, distance_upper_bound=radius)[0])
+
+    prior_p, prior_n = (np.asarray(a, np.float64).reshape(-1, 3) for a in prior_surface)
+    keep = ~_carved(prior_p, frames, carve_margin) & ~near_observed(prior_p, config.observed_radius)
+    front_p = front_n = np.zeros((0, 3))
+    if map_mesh is not None and len(map_mesh.faces):
+        c, n = np.asarray(map_mesh.triangles_center), np.asarray(map_mesh.face_normals)
+        _, first = np.unique(np.floor(c / config.voxel).astype(np.int64), axis=0, return_index=True)
+        c, n = c[first], n[first]
+        band = near_observed(c, config.frontier_reach) & ~near_observed(c, config.observed_radius)
+        band &= c[:, 2] > table_height + config.voxel  # not the map's guess into the table
+        band[band] &= ~_carved(c[band], frames, carve_margin)
+        front_p, front_n = c[band], n[band]
+    points = np.concatenate([obs_p, prior_p[keep], front_p])
+    normals = np.concatenate([obs_n, prior_n[keep], front_n])
+    seen = np.concatenate([np.ones(len(obs_p), bool), np.zeros(int(keep.sum()) + len(front_p), bool)])
+    n_all = len(_voxels(points, config.voxel)) if len(points) else 0
+    n_seen = len(_voxels(obs_p, config.voxel)) if len(obs_p) else 0
+    coverage = n_seen / n_all if n_all else 0.0
+    return SurfaceEstimate(points, normals, seen, float(coverage), len(front_p), config.voxel)
+
+
+def concatenate(a: Execution, b: Execution) -> Execution:
+    """The execution of a's path followed by b's, b starting where a ended (its first pose is a's
+    last one and is not repeated); b's waypoint and frame indices follow a's."""
+    off = len(a.q_initial) - 1
+    return Execution(
+        q=np.concatenate([a.q, b.q[1:]]), T_world_cam=np.concatenate([a.T_world_cam, b.T_world_cam[1:]]),
+        waypoint_index=np.concatenate([a.waypoint_index, b.waypoint_index[1:] + off]),
+        q_initial=np.concatenate([a.q_initial, b.q_initial[1:]]),
+        frame_index=np.concatenate([a.frame_index, b.frame_index + off]),
+        frame_T_world_cam=np.concatenate([a.frame_T_world_cam, b.frame_T_world_cam]),
+        frame_time=np.concatenate([a.frame_time, b.frame_time]),
+        e_dist_model=np.concatenate([a.e_dist_model, b.e_dist_model[1:]]),
+        e_orient_model=np.concatenate([a.e_orient_model, b.e_orient_model[1:]]),
+        timings={k: a.timings.get(k, 0.0) + b.timings.get(k, 0.0) for k in {*a.timings, *b.timings}},
+        messages=a.messages + b.messages, n_chunks_rejected=a.n_chunks_rejected + b.n_chunks_rejected,
+        stopped=b.stopped,
+    )  # fmt: skip
+
+
+def camera_path_length(robot: Robot, q: np.ndarray) -> float:
+    """Length [m] of the camera's path through the waypoints q (K, 7)."""
+    p = np.asarray(robot.camera_pose(np.asarray(q)), np.float64)[:, :3, 3]
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class OnlineViews:
+    """What the rounds added: the execution (planned path and added views), views added, their
+    camera path [m], the final estimate, and why the rounds stopped (the last message)."""
+
+    execution: Execution
+    n_views: int
+    path_length: float
+    estimate: SurfaceEstimate
+    messages: tuple[str, ...]
+    execute_s: float  # [s] wall time of executing the added views (their planning excluded)
+
+
+def add_views(
+    execution: Execution, robot: Robot, capture: Capture, online: OnlineMap, observed: ObservedPoints,
+    prior: Prior, frames: list[Frame], config: PipelineConfig, online_config: OnlineViewsConfig, *,
+    replan: bool = True, progress: Callable[[int, int], None] | None = None,
+) -> OnlineViews:  # fmt: skip
+    """Rounds of online views after `execution` (the planned path, executed to its end); `frames`
+    holds every frame taken so far and grows with the new ones (capture must append them)."""
+    pc, ex = config.perception, config.execution
+    budget_m = online_config.max_extra_path * camera_path_length(robot, execution.q_initial)
+    used_m, n_added, messages, execute_s = 0.0, 0, [], 0.0
+
+    def estimate():
+        try:
+            mesh = online.map.mesh(voxel_size=config.mesh_voxel)
+        except ValueError:
+            mesh = None
+        est = surface_estimate((observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), mesh, frames, online_config,
+                               ex.carve_margin, pc.table_height)  # fmt: skip
+        return est, mesh
+
+    est, mesh = estimate()
+    stop = ""
+    for round_i in range(online_config.max_rounds + 1):
+        if est.coverage >= online_config.target_coverage:
+            stop = f"estimated coverage {est.coverage:.3f} reached the target {online_config.target_coverage}"
+        elif est.n_unobserved_voxels < online_config.min_unobserved:
+            stop = f"{est.n_unobserved_voxels} unobserved voxels left (< {online_config.min_unobserved})"
+        elif round_i == online_config.max_rounds:
+            stop = f"the {online_config.max_rounds} rounds are spent"
+        elif n_added >= online_config.max_views:
+            stop = f"the view budget ({online_config.max_views}) is spent"
+        elif execution.stopped:
+            stop = "the robot stopped"
+        if stop:
+            break
+        q_now = execution.q[-1]
+        occluder = mesh if mesh is not None else prior.mesh
+        surface = Prior(est.points, est.normals, occluder, prior.center)
+        plan = plan_views(surface, robot, q_now, config.planner_config(), targets=~est.observed)
+        keep = min(plan.n_views, 1 + online_config.max_views - n_added)
+        path = None
+        while keep >= 2:  # the fewest views dropped from the end that fit the remaining path budget
+            try:
+                path = path_through_views(robot, _first_views(plan, keep), surface, q_now, config)
+            except PlanningError as err:
+                messages.append(f"online views, round {round_i + 1}: {err}")
+                path = None
+                break
+            if used_m + camera_path_length(robot, path.q) <= budget_m:
+                break
+            path, keep = None, keep - 1
+        if path is None:
+            stop = (f"no reachable view of the unobserved surface fits the path budget ({budget_m:.2f} m, "
+                    f"{used_m:.2f} m used)") if plan.n_views >= 2 else "no reachable view sees the unobserved surface"  # fmt: skip
+            break
+        length = camera_path_length(robot, path.q)
+        t0 = float(execution.frame_time[-1]) if len(execution.frame_time) else 0.0
+        uncarved = ~_carved(prior.surface_points, frames, ex.carve_margin)  # what the frames so far left of M_p
+        t_exec = time.perf_counter()
+        more = execute_path(path.q, robot, capture, online, observed,
+                            (prior.surface_points[uncarved], prior.surface_normals[uncarved]), ex, d_star=config.d_star, table_height=pc.table_height, replan=replan, t0=t0,
+                            progress=progress)  # fmt: skip
+        execute_s += time.perf_counter() - t_exec
+        execution = concatenate(execution, more)
+        used_m += length
+        n_added += keep - 1
+        messages.append(f"online views, round {round_i + 1}: estimated coverage {est.coverage:.3f}, "
+                        f"{keep - 1} views added for {int((~est.observed).sum())} unobserved points "
+                        f"({est.n_frontier} on M_c's frontier), {length:.2f} m")  # fmt: skip
+        est, mesh = estimate()
+    messages.append(f"online views: {n_added} added, {used_m:.2f} m; {stop}")
+    return OnlineViews(execution, n_added, used_m, est, tuple(messages), execute_s)
+
+
+def _first_views(plan, k: int):
+    """The plan with only its first k views (in visiting order)."""
+    return dataclasses.replace(plan, T_world_cam=plan.T_world_cam[:k], q=plan.q[:k],
+                               candidate_index=plan.candidate_index[:k])  # fmt: skip
+
+
+__all__ = ["OnlineViews", "SurfaceEstimate", "add_views", "concatenate", "surface_estimate"]

@@ -1,0 +1,104 @@
+"""The coverage estimate and the pieces of online view planning (osvp_jax.pipeline.online_views),
+against analytic area fractions on a sphere."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from osvp_jax.frames import Frame, Intrinsics
+from osvp_jax.pipeline import Execution, OnlineViewsConfig, surface_estimate
+from osvp_jax.pipeline.online_views import concatenate
+
+R = 0.1  # [m] sphere radius
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    """A dense sphere of radius R at the origin: (mesh, points (N, 3), outward normals (N, 3))."""
+    mesh = trimesh.creation.icosphere(subdivisions=6, radius=R)
+    pts, face = trimesh.sample.sample_surface_even(mesh, 40_000, seed=0)
+    return mesh, pts, mesh.face_normals[face]
+
+
+def _band_share(z_lo: float, z_hi: float) -> float:
+    """Share of the sphere's area with z in [z_lo, z_hi] (Archimedes: area is linear in z)."""
+    return (z_hi - z_lo) / (2 * R)
+
+
+def test_prior_seen_on_one_half_estimates_its_area_share(sphere):
+    _, pts, nrm = sphere
+    up = pts[:, 2] > 0
+    cfg = OnlineViewsConfig()
+    est = surface_estimate((pts[up], nrm[up]), (pts, nrm), None, [], cfg, table_height=-1.0)
+    # prior points within observed_radius of an observed point count as observed: the unobserved part
+    # is z < -r (chord ~ arc this close to the equator)
+    r = cfg.observed_radius
+    expected = 0.5 / (0.5 + _band_share(-R, -r))
+    assert est.coverage == pytest.approx(expected, abs=0.03)
+    assert est.n_frontier == 0
+    assert est.n_unobserved_voxels > 0
+    # all of it observed: coverage 1 and nothing left to plan for
+    full = surface_estimate((pts, nrm), (pts, nrm), None, [], cfg, table_height=-1.0)
+    assert full.coverage == pytest.approx(1.0) and full.n_unobserved_voxels == 0
+
+
+def test_frontier_is_the_maps_surface_next_to_the_observed_edge(sphere):
+    mesh, pts, nrm = sphere
+    up = pts[:, 2] > 0
+    cfg = OnlineViewsConfig()
+    est = surface_estimate((pts[up], nrm[up]), (np.zeros((0, 3)), np.zeros((0, 3))), mesh, [], cfg, table_height=-1.0)
+    # frontier: the map's surface between observed_radius and frontier_reach below the equator
+    expected = 0.5 / (0.5 + _band_share(-cfg.frontier_reach, -cfg.observed_radius))
+    assert est.coverage == pytest.approx(expected, abs=0.03)
+    front = est.points[~est.observed]
+    assert len(front) == est.n_frontier > 0
+    assert front[:, 2].max() < -cfg.observed_radius + 0.005 and front[:, 2].min() > -cfg.frontier_reach - 0.005
+    # a frontier below the table is the map's guess into the table: none
+    low = surface_estimate((pts[up], nrm[up]), (np.zeros((0, 3)), np.zeros((0, 3))), mesh, [], cfg, table_height=0.0)
+    assert low.n_frontier == 0 and low.coverage == pytest.approx(1.0)
+
+
+def test_prior_points_a_frame_saw_through_are_not_surface(sphere):
+    """A frame from below that measured 2 m everywhere carved the whole lower half of the prior."""
+    _, pts, nrm = sphere
+    up = pts[:, 2] > 0
+    K = Intrinsics(width=64, height=48, fx=20.0, fy=20.0, cx=31.5, cy=23.5)
+    T = np.eye(4)  # camera +z along world +z: it looks up
+    T[2, 3] = -0.5
+    frame = Frame(depth=np.full((48, 64), 2.0, np.float32), intrinsics=K, T_world_cam=T)
+    est = surface_estimate((pts[up], nrm[up]), (pts, nrm), None, [frame], OnlineViewsConfig(), table_height=-1.0)
+    assert est.coverage == pytest.approx(1.0)
+
+
+def _execution(n_waypoints: int, n_poses: int, n_frames: int, t0: float) -> Execution:
+    q = np.random.default_rng(n_poses).normal(size=(n_poses, 7))
+    T = np.repeat(np.eye(4)[None], n_poses, axis=0)
+    return Execution(
+        q=q, T_world_cam=T, waypoint_index=np.minimum(np.arange(n_poses), n_waypoints - 1), q_initial=q[:n_waypoints],
+        frame_index=np.arange(n_frames), frame_T_world_cam=T[:n_frames], frame_time=t0 + np.arange(n_frames),
+        e_dist_model=np.zeros(n_waypoints), e_orient_model=np.zeros(n_waypoints), timings={"replan": 1.0},
+        messages=("a",), n_chunks_rejected=1,
+    )  # fmt: skip
+
+
+def test_concatenate_joins_two_executions_at_the_shared_pose():
+    a, b = _execution(5, 8, 3, 0.0), _execution(4, 6, 2, 10.0)
+    ab = concatenate(a, b)
+    assert len(ab.q) == 8 + 6 - 1 and len(ab.q_initial) == 5 + 4 - 1 and len(ab.e_dist_model) == 8
+    np.testing.assert_array_equal(ab.q[8:], b.q[1:])
+    # b's waypoint 0 is a's last waypoint (index 4): its indices follow a's
+    np.testing.assert_array_equal(ab.waypoint_index[8:], b.waypoint_index[1:] + 4)
+    np.testing.assert_array_equal(ab.frame_index, [0, 1, 2, 4, 5])
+    assert ab.timings["replan"] == 2.0 and ab.n_chunks_rejected == 2 and ab.messages == ("a", "a")
+    assert ab.waypoint_index.max() == len(ab.q_initial) - 1
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="target_coverage"):
+        OnlineViewsConfig(target_coverage=0.0)
+    with pytest.raises(ValueError, match="max_views"):
+        OnlineViewsConfig(max_views=-1)
+    with pytest.raises(ValueError, match="frontier_reach"):
+        OnlineViewsConfig(frontier_reach=0.0)
