@@ -55,9 +55,11 @@ def test_frontier_is_the_maps_surface_next_to_the_observed_edge(sphere):
     front = est.points[~est.observed]
     assert len(front) == est.n_frontier > 0
     assert front[:, 2].max() < -cfg.observed_radius + 0.005 and front[:, 2].min() > -cfg.frontier_reach - 0.005
-    # a frontier below the table is the map's guess into the table: none
+    # a frontier below the table is the map's guess into the table: none (the equator outlines the
+    # hemisphere's footprint, which no view can see)
     low = surface_estimate((pts[up], nrm[up]), (np.zeros((0, 3)), np.zeros((0, 3))), mesh, [], cfg, table_height=0.0)
-    assert low.n_frontier == 0 and low.coverage == pytest.approx(1.0)
+    assert low.n_frontier == 0 and low.observable_coverage == pytest.approx(1.0)
+    assert low.coverage == pytest.approx(2 / 3, abs=0.03)  # hemisphere 2 pi R^2, its disk pi R^2
 
 
 def test_prior_points_a_frame_saw_through_are_not_surface(sphere):
@@ -102,3 +104,22 @@ def test_config_rejects_bad_values():
         OnlineViewsConfig(max_views=-1)
     with pytest.raises(ValueError, match="frontier_reach"):
         OnlineViewsConfig(frontier_reach=0.0)
+
+
+def test_footprint_of_a_cylinder_on_the_table_is_its_unseen_bottom():
+    """A cylinder (radius a, height h) standing on the table, its wall and top all observed: the
+    estimate counts its bottom disk as unobserved (coverage = (wall + top) / all) and the observable
+    coverage is 1; nothing is left to plan views for."""
+    a, h = 0.05, 0.123  # the top not on a voxel boundary
+    mesh = trimesh.creation.cylinder(radius=a, height=h, sections=128).apply_translation([0.5, 0.0, h / 2])
+    pts, face = trimesh.sample.sample_surface_even(mesh, 40_000, seed=1)
+    nrm = mesh.face_normals[face]
+    seen = pts[:, 2] > 1e-4  # all but the bottom
+    est = surface_estimate((pts[seen], nrm[seen]), (np.zeros((0, 3)), np.zeros((0, 3))), None, [],
+                           OnlineViewsConfig(), table_height=0.0)  # fmt: skip
+    wall, disk = 2 * np.pi * a * h, np.pi * a * a
+    assert est.coverage == pytest.approx((wall + disk) / (wall + 2 * disk), abs=0.02)
+    assert est.observable_coverage == pytest.approx(1.0)
+    assert est.on_table.any() and not est.targets.any() and est.n_unobserved_voxels == 0
+    base = est.points[est.on_table]
+    assert np.linalg.norm(base[:, :2] - [0.5, 0.0], axis=1).max() < a

@@ -83,12 +83,13 @@ class ExecutionConfig:
 class OnlineViewsConfig:
     """When and how far views are added online (`osvp_jax.pipeline.online_views`)."""
 
-    target_coverage: float = 0.95  # no more views once the estimated coverage reaches this
+    target_coverage: float = 0.95  # no more views once the estimated coverage above the table reaches this
     max_rounds: int = 3  # planning rounds after the planned path
     max_views: int = 8  # views added in all rounds together
     max_extra_path: float = 0.3  # camera path the added views may take, as a share of the planned path's length
     observed_radius: float = 0.01  # [m] a point of S this close to an observed point is observed
     frontier_reach: float = 0.04  # [m] M_c's surface this close to an observed point is frontier
+    base_height: float = 0.015  # [m] surface points this close above the table outline the object's footprint
     voxel: float = 0.008  # [m] voxels in which coverage is counted
     min_unobserved: int = 8  # voxels: fewer unobserved ones end the rounds
 
@@ -99,7 +100,7 @@ class OnlineViewsConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"OnlineViewsConfig.{name} must be an int >= 0, got {v!r}")
-        for name in ("max_extra_path", "observed_radius", "frontier_reach", "voxel"):
+        for name in ("max_extra_path", "observed_radius", "frontier_reach", "base_height", "voxel"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"OnlineViewsConfig.{name} must be > 0, got {getattr(self, name)!r}")
 

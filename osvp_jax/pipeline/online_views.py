@@ -7,10 +7,14 @@ The current surface estimate S, without ground truth:
         U  frontier: M_c's surface within `frontier_reach` of an observed point, farther than
            `observed_radius` from all of them, and not carved by any frame
 
+        U  footprint: the table under the object (the convex hull, in x-y, of S's points less than
+           `base_height` above the table), which no camera can see
+
 (the frontier is the map's continuation of the observed surface into space no ray has reached:
 where a leaf or an edge goes on past what the camera saw). A point of S is observed when an observed
 point lies within `observed_radius`; the estimated coverage is the share of S's voxels (`voxel`)
-that hold an observed point.
+that hold an observed point, each voxel weighted by the area it holds (an estimate of the true coverage, whose surface samples include the
+object's underside); the observable coverage leaves the footprint out and decides when to stop.
 
 After the planned path, while the estimate is below `target_coverage` and the view and path budgets
 last, the global planner (view space, visibility, set cover, order) is run on S with the unobserved
@@ -25,6 +29,7 @@ import time
 from typing import Callable
 
 import numpy as np
+import scipy.spatial
 import trimesh
 from scipy.spatial import cKDTree
 
@@ -40,28 +45,55 @@ from osvp_jax.sdf import OnlineMap
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class SurfaceEstimate:
-    """S of the module docstring: points (N, 3) [m], outward normals (N, 3), observed (N,) bool;
-    coverage (observed voxels / voxels of S, counted in voxels of `voxel` [m]), n_frontier (points of
+    """S of the module docstring: points (N, 3) [m], outward normals (N, 3), observed (N,) bool,
+    on_table (N,) bool (the footprint); coverage (observed voxels / voxels of S, counted in voxels
+    of `voxel` [m]) and observable_coverage (the same without the footprint); n_frontier (points of
     S from M_c's frontier)."""
 
     points: np.ndarray
     normals: np.ndarray
     observed: np.ndarray
+    on_table: np.ndarray
     coverage: float
+    observable_coverage: float
     n_frontier: int
     voxel: float
 
     @property
+    def targets(self) -> np.ndarray:
+        """(N,) bool: the points views are planned for (unobserved, not on the table)."""
+        return ~self.observed & ~self.on_table
+
+    @property
     def n_unobserved_voxels(self) -> int:
-        """Voxels of S that hold no observed point."""
+        """Voxels of the targets that hold no observed point."""
         if not len(self.points):
             return 0
         seen = {tuple(k) for k in _voxels(self.points[self.observed], self.voxel)}
-        return sum(tuple(k) not in seen for k in _voxels(self.points[~self.observed], self.voxel))
+        return sum(tuple(k) not in seen for k in _voxels(self.points[self.targets], self.voxel))
 
 
 def _voxels(points: np.ndarray, voxel: float) -> np.ndarray:
     return np.unique(np.floor(np.asarray(points) / voxel).astype(np.int64), axis=0)
+
+
+def footprint(points: np.ndarray, table_height: float, base_height: float, spacing: float) -> np.ndarray:
+    """Points (K, 3) [m] `spacing` apart inside the x-y convex hull of those of `points` (N, 3) less
+    than base_height above the table (none if fewer than 3 such points or they are collinear), half
+    a spacing below the table plane, so that their voxels are their own."""
+    base = np.asarray(points, np.float64).reshape(-1, 3)
+    base = base[base[:, 2] < table_height + base_height, :2]
+    if len(base) < 3:
+        return np.zeros((0, 3))
+    try:
+        hull = scipy.spatial.Delaunay(base)
+    except scipy.spatial.QhullError:
+        return np.zeros((0, 3))
+    lo, hi = base.min(axis=0), base.max(axis=0)
+    gx, gy = (np.arange(a + spacing / 2, b, spacing) for a, b in zip(lo, hi))
+    grid = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+    inside = grid[hull.find_simplex(grid) >= 0]
+    return np.concatenate([inside, np.full((len(inside), 1), table_height - spacing / 2)], axis=1)
 
 
 def _carved(points: np.ndarray, frames: list[Frame], margin: float) -> np.ndarray:
@@ -98,13 +130,32 @@ def surface_estimate(
         band &= c[:, 2] > table_height + config.voxel  # not the map's guess into the table
         band[band] &= ~_carved(c[band], frames, carve_margin)
         front_p, front_n = c[band], n[band]
-    points = np.concatenate([obs_p, prior_p[keep], front_p])
-    normals = np.concatenate([obs_n, prior_n[keep], front_n])
-    seen = np.concatenate([np.ones(len(obs_p), bool), np.zeros(int(keep.sum()) + len(front_p), bool)])
-    n_all = len(_voxels(points, config.voxel)) if len(points) else 0
-    n_seen = len(_voxels(obs_p, config.voxel)) if len(obs_p) else 0
-    coverage = n_seen / n_all if n_all else 0.0
-    return SurfaceEstimate(points, normals, seen, float(coverage), len(front_p), config.voxel)
+    surface = np.concatenate([obs_p, prior_p[keep], front_p])
+    base_p = footprint(surface, table_height, config.base_height, config.voxel)
+    points = np.concatenate([surface, base_p])
+    normals = np.concatenate([obs_n, prior_n[keep], front_n, np.tile([0.0, 0.0, -1.0], (len(base_p), 1))])
+    seen = np.zeros(len(points), bool)
+    seen[: len(obs_p)] = True
+    on_table = np.zeros(len(points), bool)
+    on_table[len(surface) :] = True
+    coverage, observable = _area_shares(points, normals, seen, on_table, config.voxel)
+    return SurfaceEstimate(points, normals, seen, on_table, coverage, observable, len(front_p), config.voxel)
+
+
+def _area_shares(points, normals, seen, on_table, voxel: float) -> tuple[float, float]:
+    """(observed area / area, the same without the points on the table), areas counted in voxels:
+    a surface of normal n crosses about (|n_x| + |n_y| + |n_z|) voxels per voxel face of area, so
+    each voxel weighs 1 / (|n_x| + |n_y| + |n_z|) of its first point's normal."""
+    if not len(points):
+        return 0.0, 0.0
+    _, first, inv = np.unique(np.floor(points / voxel).astype(np.int64), axis=0, return_index=True,
+                              return_inverse=True)  # fmt: skip
+    inv = inv.ravel()
+    w = 1.0 / np.maximum(np.abs(normals[first]).sum(axis=1), 1.0)
+    seen_v = np.bincount(inv, weights=seen, minlength=len(first)) > 0
+    table_v = np.bincount(inv, weights=~on_table, minlength=len(first)) == 0
+    above = w[~table_v].sum()
+    return float(w[seen_v].sum() / w.sum()), float(w[seen_v & ~table_v].sum() / above) if above > 0 else 0.0
 
 
 def concatenate(a: Execution, b: Execution) -> Execution:
@@ -168,8 +219,9 @@ def add_views(
     est, mesh = estimate()
     stop = ""
     for round_i in range(online_config.max_rounds + 1):
-        if est.coverage >= online_config.target_coverage:
-            stop = f"estimated coverage {est.coverage:.3f} reached the target {online_config.target_coverage}"
+        if est.observable_coverage >= online_config.target_coverage:
+            stop = (f"estimated coverage {est.observable_coverage:.3f} of the surface above the table reached the "
+                    f"target {online_config.target_coverage}")  # fmt: skip
         elif est.n_unobserved_voxels < online_config.min_unobserved:
             stop = f"{est.n_unobserved_voxels} unobserved voxels left (< {online_config.min_unobserved})"
         elif round_i == online_config.max_rounds:
@@ -183,7 +235,7 @@ def add_views(
         q_now = execution.q[-1]
         occluder = mesh if mesh is not None else prior.mesh
         surface = Prior(est.points, est.normals, occluder, prior.center)
-        plan = plan_views(surface, robot, q_now, config.planner_config(), targets=~est.observed)
+        plan = plan_views(surface, robot, q_now, config.planner_config(), targets=est.targets)
         keep = min(plan.n_views, 1 + online_config.max_views - n_added)
         path = None
         while keep >= 2:  # the fewest views dropped from the end that fit the remaining path budget
@@ -212,7 +264,7 @@ def add_views(
         used_m += length
         n_added += keep - 1
         messages.append(f"online views, round {round_i + 1}: estimated coverage {est.coverage:.3f}, "
-                        f"{keep - 1} views added for {int((~est.observed).sum())} unobserved points "
+                        f"{keep - 1} views added for {int(est.targets.sum())} unobserved points "
                         f"({est.n_frontier} on M_c's frontier), {length:.2f} m")  # fmt: skip
         est, mesh = estimate()
     messages.append(f"online views: {n_added} added, {used_m:.2f} m; {stop}")
@@ -225,4 +277,4 @@ def _first_views(plan, k: int):
                                candidate_index=plan.candidate_index[:k])  # fmt: skip
 
 
-__all__ = ["OnlineViews", "SurfaceEstimate", "add_views", "concatenate", "surface_estimate"]
+__all__ = ["OnlineViews", "SurfaceEstimate", "add_views", "concatenate", "footprint", "surface_estimate"]
