@@ -1,34 +1,48 @@
 """Property-based tests (hypothesis) of the inputs a user or a sensor can get wrong: meshes and mesh
-files, depth frames, the set cover, the view ordering and the campaign's results.csv. Each input gives
-a valid result or a ValueError that names it; none hangs, crashes or returns NaN.
+files, depth frames, the set cover, the view ordering, the campaign's results.csv, the replanner (NaN in
+the SDF, windows at the path's ends, paths of 1-3 waypoints) and the SDF maps on empty and one-pixel
+frames. Each input gives a valid result or a ValueError (for frames BadFrameError, or a warning where
+OnlineMap.update skips one) that names it; none hangs, crashes or writes NaN into an output.
 
-Examples are derandomized (the same on every run) and few, so the file runs in seconds on CI.
+Examples are derandomized (the same on every run) and few. The replanner and map tests reuse one
+compiled step per (solver, path length) and one compiled map update across their examples.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
+import functools
 import io
 import itertools
 import math
+import re
 import warnings
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from jax.tree_util import Partial
 
 hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is in the test extra: pip install -e '.[test]'")
 from hypothesis import HealthCheck, event, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
-from osvp_jax import campaign  # noqa: E402
+from kinematics import fk  # noqa: E402
+from osvp_jax import campaign, replan  # noqa: E402
 from osvp_jax.frames import Frame, Intrinsics, backproject  # noqa: E402
 from osvp_jax.planner.ordering import path_cost, shortest_open_path  # noqa: E402
 from osvp_jax.planner.setcover import set_cover  # noqa: E402
-from osvp_jax.sdf import BadFrameError  # noqa: E402
+from osvp_jax.replan import analytic_sdf  # noqa: E402
+from osvp_jax.replan import window as win_ops  # noqa: E402
+from osvp_jax.sdf import BadFrameError, OnlineMap, Region, cpu_preset, fit_prior  # noqa: E402
 from osvp_jax.sdf.maps import check_frame  # noqa: E402
 from osvp_jax.world.objects import load_mesh_file, normalize_mesh  # noqa: E402
+from replan_paths import SPHERE_CENTER, SPHERE_RADIUS  # noqa: E402
+from tests import sdf_scenes as sc  # noqa: E402
 
 FUZZ = settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
@@ -314,3 +328,364 @@ def test_results_csv_quotes_round_trip(tmp_path):
     campaign._write_rows(path, rows)
     assert [r["reason"] for r in campaign.read_results(path)] == [r["reason"] for r in rows]
     assert io.StringIO(path.read_text()).readline() == campaign._header_line()
+
+
+# --------------------------------------------------------------------------------------------------
+# The replanner: NaN in the SDF, windows at the path's ends, paths of 1-3 waypoints
+
+REPLAN_FUZZ = settings(max_examples=4, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+
+# Two small solvers with every energy term, one compiled step per path length. "ends" has the pipeline's
+# energy (ExecutionConfig.paper(): exact SDF queries at the 32 nearest collision spheres, the normal held
+# fixed, Eq. 12 on), holds the path's first and last waypoint (fix_endpoints) and sweeps a window of 2
+# with stride 2, so on 3 waypoints its second position (2, one waypoint left) is clamped to the last
+# possible start (1). "one" has the default energy (every sphere queried, the normal differentiated) but
+# not Eq. (12), so that its step compiles in two thirds of the time; it optimizes one waypoint at a time
+# and, as by default, moves the endpoints too.
+_REPLAN_CONFIGS = {
+    "ends": replan.ReplanConfig(window=2, stride=2, iters_per_window=1, fix_endpoints=True,
+                                energy=replan.EnergyConfig(sphere_queries=32, normal_gradient=False)),
+    "one": replan.ReplanConfig(window=1, stride=1, iters_per_window=1, nullspace=False),
+}  # fmt: skip
+_SCHEDULE = {("ends", 3): [0, 1, 0, 1], ("one", 1): [0, 0, 0, 0], ("one", 2): [0, 1, 0, 1]}  # window starts
+_STEP_COMPILES: dict = {}
+
+
+@functools.cache
+def _replanner(name: str) -> replan.Replanner:
+    return replan.make_replanner(_REPLAN_CONFIGS[name])
+
+
+def _replan_params(frozen: np.ndarray) -> replan.ReplanParams:
+    """Default weights, `frozen` waypoints, and the test sphere as the bound ball of sphere_queries
+    (leaves of fixed dtypes: no recompilation between examples)."""
+    return replan.ReplanParams(frozen=np.asarray(frozen, bool), bound_center=np.asarray(SPHERE_CENTER, np.float32),
+                               bound_radius=np.float32(SPHERE_RADIUS))  # fmt: skip
+
+
+@jax.custom_jvp
+def _scale_tangent(phi, factor):
+    """phi, with its derivative multiplied by `factor` (NaN: a network whose backward pass overflows)."""
+    return phi
+
+
+@_scale_tangent.defjvp
+def _scale_tangent_jvp(primals, tangents):
+    phi, factor = primals
+    return phi, tangents[0] * factor
+
+
+def _patchy_sphere(center, radius, direction, cut, bad_value, bad_slope, x):
+    phi = analytic_sdf.safe_norm(x - center) - radius
+    bad = x @ direction > cut
+    return _scale_tangent(jnp.where(bad, phi + bad_value, phi), jnp.where(bad, bad_slope, 1.0))
+
+
+def patchy_sphere(direction, cut, bad_value=0.0, bad_slope=1.0) -> Partial:
+    """The test sphere's SDF, but phi + bad_value and grad phi * bad_slope where x . direction > cut (NaN
+    or inf there: an SDF that is not finite in part of space). Every number is a float32 leaf, so each
+    variant reuses the solver's one compilation."""
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    return Partial(_patchy_sphere, f32(SPHERE_CENTER), f32(SPHERE_RADIUS), f32(direction), f32(cut), f32(bad_value),
+                   f32(bad_slope))  # fmt: skip
+
+
+@jax.jit
+def _fk_points(robot, q):
+    return jax.vmap(fk.camera_position, (None, 0))(robot, q), jax.vmap(fk.sphere_centers, (None, 0))(robot, q)
+
+
+def _queried_points(robot, q):
+    """Where a step (or init's check) queries phi for waypoints q (k <= 3, 7): camera positions (k, 3)
+    and collision sphere centres (k * S, 3) [m] (q padded to 3 rows: one compilation)."""
+    k = len(q)
+    q = jnp.asarray(np.concatenate([q, np.repeat(q[-1:], 3 - k, axis=0)]), robot.lower.dtype)
+    cams, centers = _fk_points(robot, q)
+    return np.asarray(cams)[:k], np.asarray(centers)[:k].reshape(-1, 3)
+
+
+_DIRECTIONS = [(1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0),
+               (0.6, -0.48, 0.64)]  # fmt: skip
+
+
+@st.composite
+def replan_cases(draw, n_waypoints: int):
+    """A path (joints uniform in their range, some exactly at a limit), where an SDF is bad (beyond a
+    plane that cuts all, part or none of the path's query points), the sign of its inf, a learning rate
+    up to 1 rad per unit gradient, frozen waypoints and a forced window start (as the pipeline sets one;
+    None: the solver's own schedule), some of them beyond the path."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    u = rng.uniform(0.1, 0.9, (n_waypoints, 7))
+    limit = draw(st.sampled_from(["inside", "lower", "upper", "both"]))
+    at = rng.random((n_waypoints, 7)) < 0.3
+    if limit == "both":
+        u[at] = rng.integers(0, 2, int(at.sum()))
+    elif limit != "inside":
+        u[at] = 0.0 if limit == "lower" else 1.0
+    return {
+        "u": u,
+        "direction": np.asarray(draw(st.sampled_from(_DIRECTIONS))),
+        "where": draw(st.sampled_from(["everywhere", "part", "beyond the path"])),
+        "fraction": draw(st.floats(0.0, 1.0)),
+        "offset": draw(st.sampled_from([1e-3, 0.02, 0.2])),
+        "inf": draw(st.sampled_from([np.inf, -np.inf])),
+        "learning_rate": draw(st.sampled_from([1e-3, 0.05, 1.0])),
+        "frozen": draw(hnp.arrays(bool, n_waypoints)),
+        "start": draw(st.sampled_from([None, None, -3, 0, n_waypoints - 1, n_waypoints, n_waypoints + 2])),
+    }
+
+
+def _cut(s: np.ndarray, case) -> float:
+    """The plane's offset along the direction, 1 mm or more from every projected query point s."""
+    if case["where"] == "everywhere":
+        return float(s.min() - 1.0)
+    if case["where"] == "part":
+        v = np.sort(s)
+        mids = [(a + b) / 2 for a, b in itertools.pairwise(v) if b - a > 2e-3]
+        if mids:
+            return float(mids[min(int(case["fraction"] * len(mids)), len(mids) - 1)])
+    return float(s.max() + case["offset"])
+
+
+@pytest.mark.parametrize("name,n_waypoints", [("ends", 3), ("one", 1)])
+@REPLAN_FUZZ
+@given(data=st.data())
+def test_replanner_on_nan_sdfs_and_short_paths_moves_only_its_window_and_never_writes_nan(
+    robot, name, n_waypoints, data
+):
+    """For each SDF that is NaN, inf (or -inf) or has a NaN gradient beyond a plane: init refuses an SDF
+    that is not finite where the path queries it (a ValueError naming the value, the point and which
+    points); a step where phi or grad phi is NaN in the window is not applied. No step writes NaN or
+    leaves the joint limits, and a step moves only its window's waypoints: not the frozen ones, not the
+    path's ends under fix_endpoints, and nothing outside the path's last window for a start beyond it."""
+    case = data.draw(replan_cases(n_waypoints))
+    rp = _replanner(name)
+    lo, hi = np.asarray(robot.lower), np.asarray(robot.upper)
+    q0 = (lo + case["u"] * (hi - lo)).astype(lo.dtype)
+    q0 = np.where(case["u"] == 0.0, lo, np.where(case["u"] == 1.0, hi, q0))  # exactly at the limit
+    d = case["direction"] / np.linalg.norm(case["direction"])
+    cams, spheres = _queried_points(robot, q0)
+    cut = _cut(np.concatenate([cams, spheres]) @ d, case)
+    event(case["where"])
+    for poison, bad_value, bad_slope in (("nan", np.nan, 1.0), ("inf", case["inf"], 1.0),
+                                         ("nan gradient", 0.0, np.nan)):  # fmt: skip
+        sdf = patchy_sphere(d, cut, bad_value, bad_slope)
+        _check_replanner_steps(robot, rp, name, q0, sdf, poison, d, cut, case)
+    compiled = rp.step.jitted._cache_size()
+    assert _STEP_COMPILES.setdefault((name, n_waypoints), compiled) == compiled, "an example recompiled the step"
+
+
+def _check_replanner_steps(robot, rp, name, q0, sdf, poison, d, cut, case):
+    """init, then 4 steps of solver `name` on path q0 with `sdf` (bad where x . d > cut), checked."""
+    n, w = len(q0), rp.config.window
+    lo, hi = np.asarray(robot.lower), np.asarray(robot.upper)
+    cams, spheres = _queried_points(robot, q0)
+    which = "camera positions" if (cams @ d > cut).any() else "collision sphere centres"
+    expect_refusal = poison != "nan gradient" and ((cams @ d > cut).any() or (spheres @ d > cut).any())
+    params = _replan_params(case["frozen"])
+    exact = rp.config.energy.sphere_queries is None  # every sphere centre queried, else the nearest ones
+    try:
+        state = rp.init(q0, sdf, robot, params, learning_rate=case["learning_rate"])
+    except ValueError as err:
+        assert expect_refusal, str(err)
+        assert re.fullmatch(rf"sdf returned (nan|inf|-inf) at \[.*\] \({which} of q_path\)", str(err)), str(err)
+        event(f"{poison}: refused")
+        return
+    assert not expect_refusal
+    np.testing.assert_array_equal(state.q, q0)
+
+    if case["start"] is not None:
+        state = state._replace(start=jnp.asarray(case["start"], jnp.int32))
+    q_prev, rejected = np.asarray(state.q), 0
+    for i in range(4):
+        if i or case["start"] is None:
+            assert int(state.start) == _SCHEDULE[name, n][i]
+        start = min(max(int(state.start), 0), n - w)  # a start beyond the path means its last window
+        rows = np.arange(start, start + w)
+        c, sp = _queried_points(robot, q_prev[rows])
+        clear = np.abs(np.concatenate([c, sp]) @ d - cut).min() > 1e-4  # no point within rounding of the plane
+        cam_bad, any_bad = bool((c @ d > cut).any()), bool((np.concatenate([c, sp]) @ d > cut).any())
+        state, info = rp.step(state, sdf, robot, params)
+        q = np.asarray(state.q)
+        assert np.isfinite(q).all(), f"step {i} wrote a non-finite joint angle"
+        assert ((q >= lo) & (q <= hi)).all(), f"step {i} left the joint limits"
+        assert int(info.start) == start
+        may_move = np.zeros(n, bool)
+        may_move[rows] = True
+        may_move &= ~case["frozen"]
+        if rp.config.fix_endpoints:
+            may_move[[0, -1]] = False
+        moved = (q != q_prev).any(axis=1)
+        assert not (moved & ~may_move).any(), f"step {i} at start {start} moved waypoints {np.flatnonzero(moved)}"
+        if clear and not any_bad:
+            assert bool(info.finite), f"step {i} rejected although phi is finite and smooth in its window"
+        # (a NaN gradient at a sphere fixed to the base does not reach dE/dq; at the camera it does; with
+        # sphere_queries a far sphere is priced at a bound, not queried)
+        if clear and (cam_bad and poison != "inf" or poison == "nan" and any_bad and exact):
+            assert not bool(info.finite), f"step {i} applied although phi or grad phi is NaN in its window"
+        if not bool(info.finite):
+            rejected += 1
+            assert not moved.any()
+        assert int(state.n_rejected) == rejected
+        q_prev = q
+    event(f"{poison}: {rejected} of 4 steps rejected")
+
+
+def test_replanner_moves_free_endpoints_holds_fixed_ones_and_refuses_paths_shorter_than_its_window(robot):
+    """As designed (ReplanConfig.fix_endpoints, default False): a 1- or 2-waypoint path is optimized
+    everywhere, its first and last waypoint included; under fix_endpoints only the inner waypoint of a
+    3-waypoint path moves, in either window position. A path shorter than the window (0 or 1 waypoints
+    for a window of 2) or not (N, 7) is refused by name."""
+    sdf = patchy_sphere((0.0, 0.0, 1.0), 1e3)  # nowhere bad: the same compiled steps as above
+    home = np.asarray(robot.home)
+    for name, n, expected in (("one", 1, [True]), ("one", 2, [True, True]), ("ends", 3, [False, True, False])):
+        rp = _replanner(name)
+        q0 = (home + 0.05 * np.arange(n)[:, None]).astype(home.dtype)
+        params = _replan_params(np.zeros(n, bool))
+        state = rp.init(q0, sdf, robot, params, learning_rate=0.05)
+        for _ in range(2):
+            state, info = rp.step(state, sdf, robot, params)
+            assert bool(info.finite)
+        assert (np.asarray(state.q) != q0).any(axis=1).tolist() == expected, name
+    rp = _replanner("ends")
+    for n in (0, 1):
+        with pytest.raises(ValueError, match=rf"the window \(2 waypoints\) is longer than the path \(q_path has {n} "):
+            rp.init(np.tile(home, (n, 1)), sdf, robot, _replan_params(np.zeros(n, bool)))
+    with pytest.raises(ValueError, match=r"q_path must have shape \(N, 7\) or \(B, N, 7\), got \(7,\)"):
+        rp.init(home, sdf, robot, _replan_params(np.zeros(1, bool)))
+
+
+@settings(FUZZ, max_examples=20)
+@given(st.integers(1, 6).flatmap(lambda n: st.integers(1, n).flatmap(
+    lambda w: st.tuples(st.just(n), st.just(w), st.integers(1, w), st.integers(1, 3)))))  # fmt: skip
+def test_window_positions_cover_the_path_and_the_last_one_ends_at_its_end(case):
+    """The sweep (window_start): starts in [0, N - w], each held iters_per_window steps, 0 first, then
+    stride apart, the last clamped to N - w (a window never runs past the path); then again from 0; with
+    stride <= w every waypoint is optimized. At every start the cut-out window (extract) is the path
+    there, its neighbours beyond the path's ends masked, and embed puts it back there."""
+    n, w, stride, ipw = case
+    n_pos = win_ops.n_positions(n, w, stride)
+    starts = np.asarray(win_ops.window_start(jnp.arange(2 * n_pos * ipw), n, w, stride, ipw))
+    positions = starts[::ipw][:n_pos]
+    assert (starts.reshape(-1, ipw) == starts[::ipw, None]).all()  # held iters_per_window steps
+    assert np.array_equal(starts[: n_pos * ipw], starts[n_pos * ipw :])  # the sweep repeats
+    assert positions[0] == 0 and positions[-1] == n - w and ((0 <= positions) & (positions <= n - w)).all()
+    steps = np.diff(positions)
+    assert (steps[:-1] == stride).all() and ((0 < steps) & (steps <= stride)).all()
+    covered = np.zeros(n, bool)
+    q = np.arange(n * 7, dtype=np.float32).reshape(n, 7)
+    m = 2  # energies.N_NEIGHBOURS
+    for s in positions:
+        covered[s : s + w] = True
+        win_q, valid, full = map(np.asarray, _extract_embed(jnp.asarray(q), jnp.int32(s), w))
+        index = np.arange(s - m, s + w + m)
+        inside = (index >= 0) & (index < n)
+        assert np.array_equal(valid, inside) and np.array_equal(win_q[inside], q[index[inside]])
+        assert np.array_equal(full[s : s + w], q[s : s + w]) and not full[:s].any() and not full[s + w :].any()
+    assert covered.all()
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _extract_embed(q, start, w):
+    """The window at `start` (its rows and valid mask) and its inner rows embedded back (one compilation
+    per shape, not one per primitive)."""
+    win = win_ops.extract(q, start, w)
+    return win.q, win.valid, win_ops.embed(win.inner, start, q.shape[0])
+
+
+# --------------------------------------------------------------------------------------------------
+# The online map and the prior on frames with no valid pixel or one
+
+MAP_FUZZ = settings(max_examples=16, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+
+_SPHERE = sc.Sphere()
+_REGION = Region(tuple(np.asarray(_SPHERE.center, float)), (0.1, 0.1, 0.1))
+_VIEWS = [sc.render(_SPHERE, T, Intrinsics.realsense_d435(16, 12)) for T in sc.ring_poses(_SPHERE.center, 3)]
+_PROBES = np.asarray(_SPHERE.center) + np.array([[0, 0, 0], [0.08, 0, 0], [0, -0.05, 0.05], [0.3, 0.3, 0.3]])
+
+
+@functools.cache
+def _online_map(min_object_rays: int) -> OnlineMap:
+    """An online map of the CPU preset (the same compiled update as tests/test_sdf.py's), 2 steps per
+    keyframe and 1 per frame, shared by the examples (warm_up off: the first update compiles)."""
+    cfg = dataclasses.replace(cpu_preset(), min_object_rays=min_object_rays, steps_keyframe=2, steps_frame=1)
+    return OnlineMap(_REGION, cfg, jax.random.key(3), warm_up=False)
+
+
+_INVALID_DEPTH = st.sampled_from([np.nan, np.inf, -np.inf, 0.0, -0.0]) | st.floats(-1024.0, -(2.0**-100), width=32)
+
+
+@st.composite
+def sparse_frames(draw):
+    """A 16 x 12 frame of the test sphere with no valid pixel (NaN, inf, zero or negative depth) or with
+    one: on the object, or anywhere at any positive depth."""
+    base = _VIEWS[draw(st.integers(0, len(_VIEWS) - 1))]
+    depth = draw(hnp.arrays(np.float32, base.depth.shape, elements=_INVALID_DEPTH))
+    kind = draw(st.sampled_from(["no valid pixel", "one on the object", "one anywhere"]))
+    if kind == "one on the object":
+        rows, cols = np.nonzero(base.valid())
+        i = draw(st.integers(0, len(rows) - 1))
+        depth[rows[i], cols[i]] = base.depth[rows[i], cols[i]]
+    elif kind == "one anywhere":
+        depth[draw(st.integers(0, depth.shape[0] - 1)), draw(st.integers(0, depth.shape[1] - 1))] = draw(
+            st.floats(2.0**-10, 3.0, width=32)
+        )
+    return dataclasses.replace(base, depth=depth), kind
+
+
+def _expected_refusal(frame: Frame, region: Region | None, min_object_rays: int) -> str | None:
+    """What the frame checks say about `frame` (None: nothing, it is used)."""
+    valid = frame.valid()
+    if not valid.any():
+        return f"frame.depth has no valid pixel (all {valid.size} are 0, negative, NaN or inf)"
+    n_obj = len(backproject(frame)[0]) if region is None else int(region.contains(backproject(frame)[0], 1e-6).sum())
+    if n_obj < min_object_rays:
+        return (f"frame misses the object: {n_obj} of {int(valid.sum())} valid pixels hit the object region "
+                f"(need {min_object_rays})")  # fmt: skip
+    return None
+
+
+@MAP_FUZZ
+@given(sparse_frames())
+def test_online_update_skips_or_uses_an_empty_or_one_pixel_frame_and_stays_finite(frame_kind):
+    """OnlineMap.update on a frame without a valid pixel, or with one, skips it with a warning saying
+    why and leaves the map as it was, or (one pixel on the object, a map that needs only 1) counts it
+    and trains: finite loss, parameters, phi and grad phi. Each frame goes to a map of the preset
+    (min_object_rays 20) and to one that needs a single object ray."""
+    frame, kind = frame_kind
+    event(kind)
+    for min_object_rays in (20, 1):
+        _check_online_update(_online_map(min_object_rays), frame, min_object_rays)
+
+
+def _check_online_update(om: OnlineMap, frame: Frame, min_object_rays: int) -> None:
+    before, n_frames, pending = jax.tree_util.tree_leaves(om.map.params), om.n_frames, om.pending_steps
+    expected = _expected_refusal(frame, _REGION, min_object_rays)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        info = om.update(frame)
+    said = [str(m.message) for m in caught if str(m.message).startswith("OnlineMap.update")]
+    if expected is not None:
+        assert said == [f"OnlineMap.update: skipped a frame: {expected}"]
+        assert not info.used and info.steps == 0 and math.isnan(info.loss) and info.pending == pending
+        assert om.n_frames == n_frames and om.pending_steps == pending
+        assert all(np.array_equal(a, b) for a, b in zip(before, jax.tree_util.tree_leaves(om.map.params)))
+        event(f"min_object_rays {min_object_rays}: skipped")
+        return
+    event(f"min_object_rays {min_object_rays}: used")
+    assert not said and info.used and info.steps == (2 if info.keyframe else 1) and info.pending == 0
+    assert math.isfinite(info.loss) and om.n_frames == n_frames + 1 and om.map.params_finite()
+    phi, grad = om.map.phi_and_grad(_PROBES)
+    assert np.isfinite(phi).all() and np.isfinite(grad).all()
+
+
+@FUZZ
+@given(sparse_frames(), st.booleans())
+def test_fit_prior_refuses_an_empty_or_one_pixel_frame_saying_what_is_wrong(frame_kind, with_region):
+    """fit_prior on a frame without a valid pixel, or with one (fewer than min_object_rays), raises
+    BadFrameError saying which, before any training step."""
+    frame, _ = frame_kind
+    region = _REGION if with_region else None
+    with pytest.raises(BadFrameError) as err:
+        fit_prior(frame, cpu_preset(), jax.random.key(0), region=region)
+    assert str(err.value) == _expected_refusal(frame, region, cpu_preset().min_object_rays)
