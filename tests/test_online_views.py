@@ -3,6 +3,8 @@ against analytic area fractions on a sphere."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -95,6 +97,12 @@ def test_concatenate_joins_two_executions_at_the_shared_pose():
     np.testing.assert_array_equal(ab.frame_index, [0, 1, 2, 4, 5])
     assert ab.timings["replan"] == 2.0 and ab.n_chunks_rejected == 2 and ab.messages == ("a", "a")
     assert ab.waypoint_index.max() == len(ab.q_initial) - 1
+    # a stopped before its path's end: b's first waypoint is its own entry; the stop is kept
+    a_stop = dataclasses.replace(a, stopped="stopped before waypoint 3 of 5: ...")
+    ab = concatenate(a_stop, b)
+    assert len(ab.q_initial) == 5 + 4 and len(ab.e_dist_model) == 9 and ab.stopped == a_stop.stopped
+    np.testing.assert_array_equal(ab.waypoint_index[8:], b.waypoint_index[1:] + 5)
+    np.testing.assert_array_equal(ab.q_initial[5:], b.q_initial)
 
 
 def test_config_rejects_bad_values():

@@ -159,21 +159,24 @@ def _area_shares(points, normals, seen, on_table, voxel: float) -> tuple[float, 
 
 
 def concatenate(a: Execution, b: Execution) -> Execution:
-    """The execution of a's path followed by b's, b starting where a ended (its first pose is a's
-    last one and is not repeated); b's waypoint and frame indices follow a's."""
-    off = len(a.q_initial) - 1
+    """The execution of a's path followed by b's, b starting where a ended: its first pose is a's
+    last one and is not repeated, its first waypoint is a's last one (or, where a stopped before its
+    path's end, its own entry after a's waypoints); b's waypoint and frame indices follow a's.
+    stopped: b's reason, else a's (the robot stopped once and went on)."""
+    shared = 0 if a.stopped else 1
+    off = len(a.q_initial) - shared
     return Execution(
         q=np.concatenate([a.q, b.q[1:]]), T_world_cam=np.concatenate([a.T_world_cam, b.T_world_cam[1:]]),
         waypoint_index=np.concatenate([a.waypoint_index, b.waypoint_index[1:] + off]),
-        q_initial=np.concatenate([a.q_initial, b.q_initial[1:]]),
+        q_initial=np.concatenate([a.q_initial, b.q_initial[shared:]]),
         frame_index=np.concatenate([a.frame_index, b.frame_index + off]),
         frame_T_world_cam=np.concatenate([a.frame_T_world_cam, b.frame_T_world_cam]),
         frame_time=np.concatenate([a.frame_time, b.frame_time]),
-        e_dist_model=np.concatenate([a.e_dist_model, b.e_dist_model[1:]]),
-        e_orient_model=np.concatenate([a.e_orient_model, b.e_orient_model[1:]]),
+        e_dist_model=np.concatenate([a.e_dist_model, b.e_dist_model[shared:]]),
+        e_orient_model=np.concatenate([a.e_orient_model, b.e_orient_model[shared:]]),
         timings={k: a.timings.get(k, 0.0) + b.timings.get(k, 0.0) for k in {*a.timings, *b.timings}},
         messages=a.messages + b.messages, n_chunks_rejected=a.n_chunks_rejected + b.n_chunks_rejected,
-        stopped=b.stopped,
+        stopped=b.stopped or a.stopped,
     )  # fmt: skip
 
 
@@ -201,8 +204,9 @@ def add_views(
     prior: Prior, frames: list[Frame], config: PipelineConfig, online_config: OnlineViewsConfig, *,
     replan: bool = True, progress: Callable[[int, int], None] | None = None,
 ) -> OnlineViews:  # fmt: skip
-    """Rounds of online views after `execution` (the planned path, executed to its end); `frames`
-    holds every frame taken so far and grows with the new ones (capture must append them)."""
+    """Rounds of online views after `execution` (the planned path, executed to its end or to where
+    the robot stopped: the views then start from there); `frames` holds every frame taken so far and
+    grows with the new ones (capture must append them)."""
     pc, ex = config.perception, config.execution
     budget_m = online_config.max_extra_path * camera_path_length(robot, execution.q_initial)
     used_m, n_added, messages, execute_s = 0.0, 0, [], 0.0
@@ -228,8 +232,6 @@ def add_views(
             stop = f"the {online_config.max_rounds} rounds are spent"
         elif n_added >= online_config.max_views:
             stop = f"the view budget ({online_config.max_views}) is spent"
-        elif execution.stopped:
-            stop = "the robot stopped"
         if stop:
             break
         q_now = execution.q[-1]
