@@ -131,3 +131,16 @@ def test_footprint_of_a_cylinder_on_the_table_is_its_unseen_bottom():
     assert est.on_table.any() and not est.targets.any() and est.n_unobserved_voxels == 0
     base = est.points[est.on_table]
     assert np.linalg.norm(base[:, :2] - [0.5, 0.0], axis=1).max() < a
+
+
+def test_prior_points_inside_the_map_are_not_surface(sphere):
+    """Prior points half-way to the centre are unobserved surface without M_c's phi, and dropped with it."""
+    _, pts, nrm = sphere
+    up = pts[:, 2] > 0
+    cfg = OnlineViewsConfig()
+    inner = 0.5 * pts[up]  # a phantom surface inside the observed half
+    without = surface_estimate((pts[up], nrm[up]), (inner, nrm[up]), None, [], cfg, table_height=-1.0)
+    assert without.coverage < 0.9  # the phantom is 1/4 of the observed area
+    phi = lambda p: np.linalg.norm(p, axis=1) - R  # noqa: E731
+    est = surface_estimate((pts[up], nrm[up]), (inner, nrm[up]), None, [], cfg, table_height=-1.0, map_phi=phi)
+    assert est.coverage == pytest.approx(1.0)

@@ -40,7 +40,7 @@ from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints
 from osvp_jax.pipeline.views_path import PlanningError, path_through_views
 from osvp_jax.planner import Prior, plan_views
-from osvp_jax.sdf import OnlineMap
+from osvp_jax.sdf import OnlineMap, phi_at
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -106,11 +106,12 @@ def _carved(points: np.ndarray, frames: list[Frame], margin: float) -> np.ndarra
 def surface_estimate(
     observed: tuple[np.ndarray, np.ndarray], prior_surface: tuple[np.ndarray, np.ndarray],
     map_mesh: trimesh.Trimesh | None, frames: list[Frame], config: OnlineViewsConfig, carve_margin: float = 0.015,
-    table_height: float = 0.0,
+    table_height: float = 0.0, map_phi: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> SurfaceEstimate:  # fmt: skip
     """S and its estimated coverage (module docstring) from the observed points and their normals,
     M_p's surface points and normals ((P, 3) [m] each), M_c's marching-cubes mesh (None: no
-    frontier) and the frames taken so far (free-space carving)."""
+    frontier), the frames taken so far (free-space carving) and M_c's phi (points (P, 3) -> (P,)
+    [m]; prior points where it is below -observed_radius lie inside the object; None: not used)."""
     obs_p, obs_n = (np.asarray(a, np.float64).reshape(-1, 3) for a in observed)
     tree = cKDTree(obs_p) if len(obs_p) else None
 
@@ -121,6 +122,8 @@ def surface_estimate(
 
     prior_p, prior_n = (np.asarray(a, np.float64).reshape(-1, 3) for a in prior_surface)
     keep = ~_carved(prior_p, frames, carve_margin) & ~near_observed(prior_p, config.observed_radius)
+    if map_phi is not None and keep.any():
+        keep[keep] &= np.asarray(map_phi(prior_p[keep])) >= -config.observed_radius
     front_p = front_n = np.zeros((0, 3))
     if map_mesh is not None and len(map_mesh.faces):
         c, n = np.asarray(map_mesh.triangles_center), np.asarray(map_mesh.face_normals)
@@ -216,8 +219,9 @@ def add_views(
             mesh = online.map.mesh(voxel_size=config.mesh_voxel)
         except ValueError:
             mesh = None
-        est = surface_estimate((observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), mesh, frames, online_config,
-                               ex.carve_margin, pc.table_height)  # fmt: skip
+        est = surface_estimate((observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals),
+                               mesh, frames, online_config, ex.carve_margin, pc.table_height,
+                               lambda p: phi_at(online.map, p))  # fmt: skip
         return est, mesh
 
     est, mesh = estimate()

@@ -29,7 +29,7 @@ from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object
 from osvp_jax.pipeline.blend import surface_sdf
 from osvp_jax.pipeline.perception import mirrored_points, segmented
 from osvp_jax.planner import Prior, ViewPlan, plan_views
-from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior, observed_part
+from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior, observed_part, phi_at
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -192,7 +192,7 @@ def run_pipeline(
         messages.append(f"M_c has no surface to mesh: {err}")
     estimate = surface_estimate((observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), recon, frames,
                                 config.online_views or OnlineViewsConfig(), config.execution.carve_margin,
-                                pc.table_height)  # fmt: skip
+                                pc.table_height, lambda p: phi_at(final_map, p))  # fmt: skip
     diagnostics["coverage_estimate"] = estimate.coverage
     if recon is not None and config.reconstruction_radius is not None:
         recon = observed_part(recon, cloud, config.reconstruction_radius)

@@ -17,7 +17,7 @@ from osvp_jax.sdf.maps import (
     fit_prior,
     isdf_preset,
 )
-from osvp_jax.sdf.mesh import VoxelGrid, extract_mesh, observed_part, voxelize
+from osvp_jax.sdf.mesh import VoxelGrid, extract_mesh, observed_part, phi_at, voxelize
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, cpu_network, init_params, isdf_network, sdf
 from osvp_jax.sdf.query import as_function, safe_normalize, sdf_apply, sdf_normals, sdf_values, sdf_values_and_grads
 from osvp_jax.sdf.training import LossParams, SampleConfig
@@ -25,6 +25,6 @@ from osvp_jax.sdf.training import LossParams, SampleConfig
 __all__ = [
     "BadFrameError", "LossParams", "MapConfig", "NetworkConfig", "OnlineMap", "Region", "SDFMap", "SDFParams",
     "SampleConfig", "UpdateInfo", "VoxelGrid", "as_function", "cpu_network", "cpu_preset", "extract_mesh",
-    "fit_prior", "init_params", "isdf_network", "isdf_preset", "observed_part", "safe_normalize", "sdf", "sdf_apply",
+    "fit_prior", "init_params", "isdf_network", "isdf_preset", "observed_part", "phi_at", "safe_normalize", "sdf", "sdf_apply",
     "sdf_normals", "sdf_values", "sdf_values_and_grads", "voxelize",
 ]  # fmt: skip

@@ -46,6 +46,11 @@ def _eval(sdf_map, points: np.ndarray, chunk: int = 65536, grads: bool = False):
     return (phi, np.concatenate(out_g)) if grads else phi
 
 
+def phi_at(sdf_map, points) -> np.ndarray:
+    """phi [m] of the map at any number of points (N, 3) [m], in blocks of one shape (one compilation)."""
+    return _eval(sdf_map, np.asarray(points, np.float32).reshape(-1, 3))
+
+
 def sdf_grid(sdf_map, voxel_size: float, pad: int = 2):
     """phi sampled on a grid over the region: (values (nx, ny, nz), origin (3,)) [m]."""
     lo, n, axes = _grid(sdf_map.region, voxel_size, pad)
