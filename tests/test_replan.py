@@ -78,7 +78,7 @@ def test_swamp_is_flat_inside_and_a_wall_at_the_limits(x64):
 # ---- the energy terms against finite differences (float64) ---------------------------------------------
 
 
-FD_TERMS = ("ten", "curv", "dist", "orient", "collision", "table", "limits", "coverage")
+FD_TERMS = ("ten", "curv", "dist", "orient", "collision", "table", "limits")
 
 
 @pytest.mark.parametrize("start,k_near", [(3, None), (0, 6)])
@@ -91,12 +91,7 @@ def test_energy_gradients_match_central_differences(x64, paths, start, k_near):
     q_path[:, 3] = -2.85 + 0.02 * rng.standard_normal(12)  # joint 4 near its lower limit: swamp wall
     q_path = jnp.asarray(q_path)
     sdf = analytic_sdf.sphere(jnp.asarray(SPHERE_CENTER), 0.1)
-    surf = SPHERE_CENTER + 0.1 * np.array([[-0.6, 0.0, 0.8], [-0.6, 0.3, 0.74], [0.0, 0.0, 1.0]])
-    params = replan.ReplanParams(
-        tau=0.05, table_height=0.45, bound_center=jnp.asarray(SPHERE_CENTER), bound_radius=0.1,
-        coverage_points=jnp.asarray(surf), coverage_weights=jnp.asarray([1.0, 0.5, 2.0]), coverage_sigma=0.1,
-        coverage_cos_fov=0.9,
-    )
+    params = replan.ReplanParams(tau=0.05, table_height=0.45, bound_center=jnp.asarray(SPHERE_CENTER), bound_radius=0.1)
     cfg = E.EnergyConfig(terms=FD_TERMS, sphere_queries=k_near)
     ctx = E.Context(sdf, robot, params, cfg)
     win = W.extract(q_path, start, 6)
@@ -220,39 +215,20 @@ def test_weights_params_sdf_and_learning_rate_do_not_recompile(robot, paths, sdf
 
 @pytest.fixture(scope="module")
 def rpc():
-    """A small solver (smoothing, limits and the coverage term) whose compiled `run` tests share."""
-    cfg = replan.ReplanConfig(
-        coverage=True, nullspace=False, energy=replan.EnergyConfig(terms=("ten", "curv", "limits"))
-    )
+    """A small solver (smoothing and limits) whose compiled `run` tests share."""
+    cfg = replan.ReplanConfig(nullspace=False, energy=replan.EnergyConfig(terms=("ten", "curv", "limits")))
     return replan.make_replanner(cfg)
 
 
-def test_coverage_term_pulls_cameras_toward_unseen_points(robot, paths, sdf, rpc):
-    """Beyond the paper: with the flag on, the view score of a weighted surface point grows."""
-    cfg = rpc.config
-    az, el = np.deg2rad(60.0), np.deg2rad(20.0)  # beyond the arc's end (45 deg), lower than it (65 deg)
-    target = SPHERE_CENTER + SPHERE_RADIUS * np.array([-np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-    params = replan.ReplanParams(
-        coverage_points=target[None], coverage_weights=np.array([5.0]), coverage_sigma=0.1, coverage_cos_fov=0.97
-    )
-    q0 = paths["good"]
-    state = rpc.run(rpc.init(q0, sdf, robot, params), sdf, robot, params, n_steps=300)
-
-    def score(q):
-        ctx = E.Context(sdf, robot, params, cfg.energy_config())
-        win = W.extract(jnp.asarray(q), 0, N_WP)
-        return -float(E.coverage(win, ctx))
-
-    assert score(state.q) > 1.5 * score(q0) > 0
-    off = params.with_weights(coverage=0.0)
-    state0 = rpc.run(rpc.init(q0, sdf, robot, off), sdf, robot, off, n_steps=300)
-    assert abs(score(state0.q) - score(q0)) < 0.1 * score(q0)  # weight 0: smoothing alone does not seek it
-    # run_batched == run path by path (one compiled loop for both paths)
-    qs = np.stack([q0, paths["tilted"]])
+def test_run_batched_equals_run_path_by_path(robot, paths, sdf, rpc):
+    """One compiled loop for a batch of paths gives each path's own run."""
+    params = replan.ReplanParams()
+    qs = np.stack([paths["good"], paths["tilted"]])
     both = rpc.run_batched(rpc.init(qs, sdf, robot, params), sdf, robot, params, n_steps=120)
     for b in range(2):
         one = rpc.run(rpc.init(qs[b], sdf, robot, params), sdf, robot, params, n_steps=120)
         np.testing.assert_allclose(both.q[b], one.q, rtol=0, atol=2e-6)
+        assert np.abs(np.asarray(one.q) - qs[b]).max() > 1e-4  # the steps moved the path
 
 
 # ---- bad input ----------------------------------------------------------------------------------------

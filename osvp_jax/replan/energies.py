@@ -16,7 +16,6 @@ Terms (names are the keys of `Weights`):
   collision sum_i sum_s softexp(-(phi(c_s(q_i)) - r_s) / tau)      (Sec. IV-D d, object)
   table    sum_i sum_s softexp(-(c_s,z(q_i) - r_s - h) / tau)      (Sec. IV-D d, table plane z = h)
   limits   sum_i sum_j swamp(q_ij)                                (Sec. IV-D e)
-  coverage -sum_i sum_k w_k V(q_i, x_k)                           (beyond the paper, off by default)
 """
 
 from __future__ import annotations
@@ -42,7 +41,7 @@ N_NEIGHBOURS = 2  # fixed waypoints on each side of the window that enter the fi
 @dataclasses.dataclass(frozen=True)
 class Weights:
     """lambda_k of Eq. (7). Paper defaults {ten, curv, dist, orient} = {3.0, 1.5, 7.5, 8.5} (Sec. V);
-    limits 0.1 per joint as in RelaxedIK; coverage is used only when `ReplanConfig.coverage` is on."""
+    limits 0.1 per joint as in RelaxedIK."""
 
     ten: float | jax.Array = 3.0
     curv: float | jax.Array = 1.5
@@ -51,7 +50,6 @@ class Weights:
     collision: float | jax.Array = 1.0
     table: float | jax.Array = 1.0
     limits: float | jax.Array = 0.1
-    coverage: float | jax.Array = 1.0
 
 
 @jax.tree_util.register_dataclass
@@ -63,10 +61,8 @@ class ReplanParams:
     plane z = h; eps_pos [m] the |e_dist| below which orientation is refined in the nullspace of J_p
     (Eq. 12); damping of that projector's pseudo-inverse; bound_center/bound_radius [m] a ball that
     contains the object, used (with the 1-Lipschitz bound phi(x) >= phi(p_cam) - ||x - p_cam||) to
-    skip exact SDF queries at far collision spheres; coverage_points (M, 3) [m] / coverage_weights (M,)
-    under-observed surface points and how much each is wanted (weight 0 pads); coverage_sigma [m]
-    width of the standoff band and coverage_cos_fov the cosine of the half field of view of the
-    coverage view score; frozen (N,) bool marks waypoints the optimizer must not move (e.g. a
+    skip exact SDF queries at far collision spheres; frozen (N,) bool marks waypoints the optimizer
+    must not move (e.g. a
     reconfiguration between IK branches; the default (1,) False freezes none).
     """
 
@@ -81,10 +77,6 @@ class ReplanParams:
     damping: float | jax.Array = 1e-3
     bound_center: jax.Array = dataclasses.field(default_factory=lambda: np.zeros(3, np.float32))
     bound_radius: float | jax.Array = 1e3
-    coverage_points: jax.Array = dataclasses.field(default_factory=lambda: np.zeros((1, 3), np.float32))
-    coverage_weights: jax.Array = dataclasses.field(default_factory=lambda: np.zeros((1,), np.float32))
-    coverage_sigma: float | jax.Array = 0.05
-    coverage_cos_fov: float | jax.Array = 0.82  # cos(35 deg)
     frozen: jax.Array = dataclasses.field(default_factory=lambda: np.zeros((1,), bool))
 
     def replace(self, **changes) -> ReplanParams:
@@ -347,25 +339,6 @@ def joint_limits(window: Window, ctx: Context) -> jax.Array:
     return jnp.sum(swamp(window.inner, r.lower, r.upper, ctx.params.swamp))
 
 
-def coverage(window: Window, ctx: Context) -> jax.Array:
-    """Beyond the paper (its future work): attraction toward under-observed surface points x_k with
-    weights w_k, E = -sum_i sum_k w_k V(q_i, x_k), with the smooth view score
-
-        V = exp(-(||x_k - p_i|| - d*)^2 / (2 sigma^2)) * sigmoid((z_c . u_ik - cos_fov) / 0.05),
-
-    u_ik the unit direction from the camera to x_k: high when x_k sits at the standoff distance inside
-    the field of view. Occlusion is ignored. Off unless `ReplanConfig.coverage` is set."""
-    prm = ctx.params
-    kin = _kin(window, ctx)
-    p, z = kin.p_cam, kin.z_cam
-    d = prm.coverage_points[None, :, :] - p[:, None, :]  # (w, M, 3)
-    dist = safe_norm(d)
-    u = safe_normalize(d)
-    band = jnp.exp(-jnp.square(dist - prm.d_star) / (2.0 * jnp.square(prm.coverage_sigma)))
-    cone = jax.nn.sigmoid((jnp.sum(z[:, None, :] * u, axis=-1) - prm.coverage_cos_fov) / 0.05)
-    return -jnp.sum(prm.coverage_weights * band * cone)
-
-
 TERMS: dict[str, Term] = {
     "ten": tension,
     "curv": curvature,
@@ -374,7 +347,6 @@ TERMS: dict[str, Term] = {
     "collision": collision,
     "table": table,
     "limits": joint_limits,
-    "coverage": coverage,
 }
 
 
@@ -409,7 +381,7 @@ def total_energy(window: Window, ctx: Context):
 __all__ = [
     "Context", "EnergyConfig", "N_NEIGHBOURS", "ReplanParams", "TERMS", "Term", "Weights", "Window",
     "WindowKinematics", "kinematics_of", "prepare",
-    "camera_errors", "camera_frames", "collision", "coverage", "curvature", "distance", "joint_limits",
+    "camera_errors", "camera_frames", "collision", "curvature", "distance", "joint_limits",
     "named_energy", "orientation", "safe_normalize", "sdf_query", "sdf_value_and_grad", "table", "tension",
     "total_energy",
 ]

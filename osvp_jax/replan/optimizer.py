@@ -43,15 +43,13 @@ class ReplanConfig:
     """Static settings (hashable; changing one recompiles). window: w waypoints optimized per step
     (the paper's 20); stride: waypoints the window moves between positions; iters_per_window: steps
     at one position; nullspace: Eq. (12) on/off; fix_endpoints: keep the path's first and last
-    waypoint (the view poses) fixed; coverage: add the coverage-seeking energy (beyond the paper);
-    energy: which terms and how many collision spheres are queried exactly per waypoint."""
+    waypoint (the view poses) fixed; energy: which terms and how many collision spheres are queried exactly per waypoint."""
 
     window: int = 20
     stride: int = 10
     iters_per_window: int = 50
     nullspace: bool = True
     fix_endpoints: bool = False
-    coverage: bool = False
     energy: EnergyConfig = EnergyConfig()
 
     def __post_init__(self):
@@ -62,14 +60,6 @@ class ReplanConfig:
         k = self.energy.sphere_queries
         if k is not None and (not isinstance(k, int) or k < 1):
             raise ValueError(f"EnergyConfig.sphere_queries must be None or a positive int, got {k!r}")
-
-    def energy_config(self) -> EnergyConfig:
-        terms = self.energy.terms
-        if self.coverage and "coverage" not in terms:
-            terms = terms + ("coverage",)
-        if not self.coverage:
-            terms = tuple(t for t in terms if t != "coverage")
-        return dataclasses.replace(self.energy, terms=terms)
 
 
 class ReplanState(NamedTuple):
@@ -133,7 +123,7 @@ def window_gradient(q_path, start, sdf, robot: Robot, params: ReplanParams, conf
     """The descent direction of one window step, before the optimizer: dE/dq on the window (w, n)
     with the orientation part projected onto the nullspace of J_p where |e_dist| < eps_pos (Eq. 12).
     Returns (g (w, n), total energy, parts, nullspace mask (w,))."""
-    ecfg = config.energy_config()
+    ecfg = config.energy
     w = config.window
     win = win_ops.extract(q_path, start, w)
     ctx = Context(sdf, robot, params, ecfg)
