@@ -61,7 +61,9 @@ def test_frontier_is_the_maps_surface_next_to_the_observed_edge(sphere):
     # hemisphere's footprint, which no view can see)
     low = surface_estimate((pts[up], nrm[up]), (np.zeros((0, 3)), np.zeros((0, 3))), mesh, [], cfg, table_height=0.0)
     assert low.n_frontier == 0 and low.observable_coverage == pytest.approx(1.0)
-    assert low.coverage == pytest.approx(2 / 3, abs=0.03)  # hemisphere 2 pi R^2, its disk pi R^2
+    # hemisphere 2 pi R^2, its disk pi R^2 of which the rim within observed_radius counts as seen
+    rim = np.pi * (R**2 - (R - cfg.observed_radius) ** 2)
+    assert low.coverage == pytest.approx((2 + rim / (np.pi * R**2)) / 3, abs=0.03)
 
 
 def test_prior_points_a_frame_saw_through_are_not_surface(sphere):
@@ -114,21 +116,31 @@ def test_config_rejects_bad_values():
         OnlineViewsConfig(frontier_reach=0.0)
 
 
+CYLINDER = (0.05, 0.123)  # [m] radius, height (the top not on a voxel boundary)
+
+
+def _cylinder():
+    """A cylinder standing on the table at (0.5, 0): points, normals, and all but its bottom."""
+    a, h = CYLINDER
+    mesh = trimesh.creation.cylinder(radius=a, height=h, sections=128).apply_translation([0.5, 0.0, h / 2])
+    pts, face = trimesh.sample.sample_surface_even(mesh, 40_000, seed=1)
+    return pts, mesh.face_normals[face], pts[:, 2] > 1e-4
+
+
 def test_footprint_of_a_cylinder_on_the_table_is_its_unseen_bottom():
     """A cylinder (radius a, height h) standing on the table, its wall and top all observed: the
     estimate counts its bottom disk as unobserved (coverage = (wall + top) / all) and the observable
     coverage is 1; nothing is left to plan views for."""
-    a, h = 0.05, 0.123  # the top not on a voxel boundary
-    mesh = trimesh.creation.cylinder(radius=a, height=h, sections=128).apply_translation([0.5, 0.0, h / 2])
-    pts, face = trimesh.sample.sample_surface_even(mesh, 40_000, seed=1)
-    nrm = mesh.face_normals[face]
-    seen = pts[:, 2] > 1e-4  # all but the bottom
+    a, h = CYLINDER
+    pts, nrm, seen = _cylinder()
     est = surface_estimate((pts[seen], nrm[seen]), (np.zeros((0, 3)), np.zeros((0, 3))), None, [],
                            OnlineViewsConfig(), table_height=0.0)  # fmt: skip
     wall, disk = 2 * np.pi * a * h, np.pi * a * a
-    assert est.coverage == pytest.approx((wall + disk) / (wall + 2 * disk), abs=0.02)
+    rim = disk - np.pi * (a - OnlineViewsConfig().observed_radius) ** 2  # within observed_radius of the wall
+    assert est.coverage == pytest.approx((wall + disk + rim) / (wall + 2 * disk), abs=0.02)
     assert est.observable_coverage == pytest.approx(1.0)
     assert est.on_table.any() and not est.targets.any() and est.n_unobserved_voxels == 0
+    assert 0 < est.observed[est.on_table].mean() < 1
     base = est.points[est.on_table]
     assert np.linalg.norm(base[:, :2] - [0.5, 0.0], axis=1).max() < a
 
@@ -144,3 +156,16 @@ def test_prior_points_inside_the_map_are_not_surface(sphere):
     phi = lambda p: np.linalg.norm(p, axis=1) - R  # noqa: E731
     est = surface_estimate((pts[up], nrm[up]), (inner, nrm[up]), None, [], cfg, table_height=-1.0, map_phi=phi)
     assert est.coverage == pytest.approx(1.0)
+
+
+def test_no_footprint_where_a_frame_saw_the_table():
+    pts, nrm, seen = _cylinder()
+    # a frame from above that measured the bare table there: the table was seen, nothing lies on it
+    K = Intrinsics(width=64, height=48, fx=20.0, fy=20.0, cx=31.5, cy=23.5)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # camera +z along world -z: it looks down
+    T[:3, 3] = [0.5, 0.0, 0.5]
+    table_seen = Frame(depth=np.full((48, 64), 0.5, np.float32), intrinsics=K, T_world_cam=T)
+    est = surface_estimate((pts[seen], nrm[seen]), (np.zeros((0, 3)), np.zeros((0, 3))), None, [table_seen],
+                           OnlineViewsConfig(), table_height=0.0)  # fmt: skip
+    assert not est.on_table.any() and est.coverage == pytest.approx(1.0)

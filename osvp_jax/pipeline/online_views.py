@@ -8,7 +8,8 @@ The current surface estimate S, without ground truth:
            `observed_radius` from all of them, and not carved by any frame
 
         U  footprint: the table under the object (the convex hull, in x-y, of S's points less than
-           `base_height` above the table), which no camera can see
+           `base_height` above the table, where no frame saw the table), which no camera can see;
+           observed where within `observed_radius` of an observed point (a thin part's underside)
 
 (the frontier is the map's continuation of the observed surface into space no ray has reached:
 where a leaf or an edge goes on past what the camera saw). A point of S is observed when an observed
@@ -78,9 +79,9 @@ def _voxels(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def footprint(points: np.ndarray, table_height: float, base_height: float, spacing: float) -> np.ndarray:
-    """Points (K, 3) [m] `spacing` apart inside the x-y convex hull of those of `points` (N, 3) less
-    than base_height above the table (none if fewer than 3 such points or they are collinear), half
-    a spacing below the table plane, so that their voxels are their own."""
+    """Points (K, 3) [m] on the table plane, `spacing` apart, inside the x-y convex hull of those of
+    `points` (N, 3) less than base_height above it (none if fewer than 3 such points or they are
+    collinear)."""
     base = np.asarray(points, np.float64).reshape(-1, 3)
     base = base[base[:, 2] < table_height + base_height, :2]
     if len(base) < 3:
@@ -93,7 +94,7 @@ def footprint(points: np.ndarray, table_height: float, base_height: float, spaci
     gx, gy = (np.arange(a + spacing / 2, b, spacing) for a, b in zip(lo, hi))
     grid = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
     inside = grid[hull.find_simplex(grid) >= 0]
-    return np.concatenate([inside, np.full((len(inside), 1), table_height - spacing / 2)], axis=1)
+    return np.concatenate([inside, np.full((len(inside), 1), table_height)], axis=1)
 
 
 def _carved(points: np.ndarray, frames: list[Frame], margin: float) -> np.ndarray:
@@ -135,10 +136,15 @@ def surface_estimate(
         front_p, front_n = c[band], n[band]
     surface = np.concatenate([obs_p, prior_p[keep], front_p])
     base_p = footprint(surface, table_height, config.base_height, config.voxel)
+    # the table seen there (a frame measured it, or beyond): not under the object
+    base_p = base_p[~_carved(base_p, frames, -0.003)]
+    base_seen = near_observed(base_p, config.observed_radius)  # the underside of a thin part seen from above
+    base_p[:, 2] -= config.voxel / 2  # below the table plane: voxels of their own
     points = np.concatenate([surface, base_p])
     normals = np.concatenate([obs_n, prior_n[keep], front_n, np.tile([0.0, 0.0, -1.0], (len(base_p), 1))])
     seen = np.zeros(len(points), bool)
     seen[: len(obs_p)] = True
+    seen[len(surface) :] = base_seen
     on_table = np.zeros(len(points), bool)
     on_table[len(surface) :] = True
     coverage, observable = _area_shares(points, normals, seen, on_table, config.voxel)
