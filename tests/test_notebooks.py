@@ -2,8 +2,8 @@
 (OSVP_NOTEBOOK_QUICK=1: small batches, windows, images and few iterations), so that none can rot
 unnoticed, and every one is committed without outputs.
 
-The notebooks run in their own kernels, two at a time (their cost is mostly XLA compilation, one
-core each); a cell that raises fails its notebook's test with the cell and the traceback."""
+The notebooks run in their own kernels, two at a time (most of their time is XLA compilation); a
+cell that raises fails its notebook's test with the cell and the traceback."""
 
 from __future__ import annotations
 
