@@ -132,7 +132,7 @@ class PipelineConfig:
     # None: the linear joint-space bridges
     bridge: BridgeConfig | None = BridgeConfig()
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
-    online_views: OnlineViewsConfig | None = None  # views added online for unobserved surface; None: the planned ones only
+    online_views: OnlineViewsConfig | None = None  # views added online for unseen surface; None: the planned ones only
 
     def __post_init__(self):
         if not self.d_star > 0:

@@ -14,8 +14,9 @@ The current surface estimate S, without ground truth:
 (the frontier is the map's continuation of the observed surface into space no ray has reached:
 where a leaf or an edge goes on past what the camera saw). A point of S is observed when an observed
 point lies within `observed_radius`; the estimated coverage is the share of S's voxels (`voxel`)
-that hold an observed point, each voxel weighted by the area it holds (an estimate of the true coverage, whose surface samples include the
-object's underside); the observable coverage leaves the footprint out and decides when to stop.
+that hold an observed point, each voxel weighted by the area it holds (an estimate of the true
+coverage, whose surface samples include the object's underside); the observable coverage leaves the
+footprint out and decides when to stop.
 
 After the planned path, while the estimate is below `target_coverage` and the view and path budgets
 last, the global planner (view space, visibility, set cover, order) is run on S with the unobserved
@@ -47,9 +48,9 @@ from osvp_jax.sdf import OnlineMap, phi_at
 @dataclasses.dataclass(frozen=True, eq=False)
 class SurfaceEstimate:
     """S of the module docstring: points (N, 3) [m], outward normals (N, 3), observed (N,) bool,
-    on_table (N,) bool (the footprint); coverage (observed voxels / voxels of S, counted in voxels
-    of `voxel` [m]) and observable_coverage (the same without the footprint); n_frontier (points of
-    S from M_c's frontier)."""
+    on_table (N,) bool (the footprint); coverage (the observed share of S's area, counted in voxels
+    of `voxel` [m], see `_area_shares`) and observable_coverage (the same without the footprint);
+    n_frontier (points of S from M_c's frontier)."""
 
     points: np.ndarray
     normals: np.ndarray
@@ -249,27 +250,30 @@ def add_views(
         surface = Prior(est.points, est.normals, occluder, prior.center)
         plan = plan_views(surface, robot, q_now, config.planner_config(), targets=est.targets)
         keep = min(plan.n_views, 1 + online_config.max_views - n_added)
-        path = None
+        path, length, stop = None, 0.0, ""
         while keep >= 2:  # the fewest views dropped from the end that fit the remaining path budget
             try:
-                path = path_through_views(robot, _first_views(plan, keep), surface, q_now, config)
+                path = path_through_views(robot, _first_views(plan, keep), surface, q_now, config, name="online path")
             except PlanningError as err:
-                messages.append(f"online views, round {round_i + 1}: {err}")
-                path = None
+                stop = f"round {round_i + 1}: {err}"
                 break
-            if used_m + camera_path_length(robot, path.q) <= budget_m:
+            length = camera_path_length(robot, path.q)
+            if used_m + length <= budget_m:
                 break
             path, keep = None, keep - 1
         if path is None:
-            stop = (f"no reachable view of the unobserved surface fits the path budget ({budget_m:.2f} m, "
-                    f"{used_m:.2f} m used)") if plan.n_views >= 2 else "no reachable view sees the unobserved surface"  # fmt: skip
+            if not stop:
+                stop = "no reachable view sees the unobserved surface"
+                if plan.n_views >= 2:
+                    stop = (f"no reachable view of the unobserved surface fits the path budget ({budget_m:.2f} m, "
+                            f"{used_m:.2f} m used)")  # fmt: skip
             break
-        length = camera_path_length(robot, path.q)
         t0 = float(execution.frame_time[-1]) if len(execution.frame_time) else 0.0
         uncarved = ~_carved(prior.surface_points, frames, ex.carve_margin)  # what the frames so far left of M_p
         t_exec = time.perf_counter()
         more = execute_path(path.q, robot, capture, online, observed,
-                            (prior.surface_points[uncarved], prior.surface_normals[uncarved]), ex, d_star=config.d_star, table_height=pc.table_height, replan=replan, t0=t0,
+                            (prior.surface_points[uncarved], prior.surface_normals[uncarved]), ex,
+                            d_star=config.d_star, table_height=pc.table_height, replan=replan, t0=t0,
                             progress=progress)  # fmt: skip
         execute_s += time.perf_counter() - t_exec
         execution = concatenate(execution, more)

@@ -147,9 +147,9 @@ def run_pipeline(
 
     _progress(progress, "initial path")
     t0 = time.perf_counter()
-    views_path = path_through_views(robot, plan, prior, q_start, config)
+    views_path = path_through_views(robot, plan, prior, q_start, config, name="initial path")
     poses, joint_path, q_initial, original = views_path.poses, views_path.joint_path, views_path.q, views_path.original
-    messages += [f"initial {m}" if m.startswith("path IK") else m for m in views_path.messages]
+    messages += list(views_path.messages)
     phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.execution.surface_tau,
                             box=(region.lo, region.hi))
     p_initial = np.asarray(robot.camera_pose(q_initial))[:, :3, 3]
@@ -170,6 +170,7 @@ def run_pipeline(
     )  # fmt: skip
     messages += list(execution.messages)
     timings["execution"] = time.perf_counter() - t0
+    online_estimate = None  # the online rounds' last estimate: that of the final map, observed points and frames
     if config.online_views is not None:
         _progress(progress, "online views")
         t0 = time.perf_counter()
@@ -180,6 +181,7 @@ def run_pipeline(
         timings["online_views"] = time.perf_counter() - t0
         timings["execution"] += more.execute_s
         diagnostics.update(n_online_views=more.n_views, online_path_m=more.path_length)
+        online_estimate = more.estimate
 
     _progress(progress, "reconstruction")
     t0 = time.perf_counter()
@@ -190,9 +192,10 @@ def run_pipeline(
     except ValueError as err:
         recon = None
         messages.append(f"M_c has no surface to mesh: {err}")
-    estimate = surface_estimate((observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), recon, frames,
-                                config.online_views or OnlineViewsConfig(), config.execution.carve_margin,
-                                pc.table_height, lambda p: phi_at(final_map, p))  # fmt: skip
+    estimate = online_estimate or surface_estimate(
+        (observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), recon, frames,
+        OnlineViewsConfig(), config.execution.carve_margin, pc.table_height, lambda p: phi_at(final_map, p),
+    )  # fmt: skip
     diagnostics["coverage_estimate"] = estimate.coverage
     if recon is not None and config.reconstruction_radius is not None:
         recon = observed_part(recon, cloud, config.reconstruction_radius)

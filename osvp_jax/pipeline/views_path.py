@@ -41,18 +41,19 @@ class ViewsPath:
     messages: tuple[str, ...]
 
 
-def path_through_views(robot: Robot, plan: ViewPlan, prior: Prior, q_start: np.ndarray,
-                       config: PipelineConfig) -> ViewsPath:  # fmt: skip
-    """Join the plan's views from q_start (7,) [rad] (where the robot is; the plan's first view).
-    Raises PlanningError when the path is too long or the IK fails on more than half of it."""
+def path_through_views(robot: Robot, plan: ViewPlan, prior: Prior, q_start: np.ndarray, config: PipelineConfig,
+                       name: str = "path") -> ViewsPath:  # fmt: skip
+    """Join the plan's views from q_start (7,) [rad] (where the robot is; the plan's first view);
+    `name` names the path in the messages. Raises PlanningError when the path is too long or the IK
+    fails on more than half of it."""
     messages = []
     poses = join_views(plan, prior, config)
     if len(poses) > config.max_waypoints:
-        raise PlanningError(f"the path has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
+        raise PlanningError(f"the {name} has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
                             "raise the interpolation spacing")  # fmt: skip
     joint_path = solve_joint_path(robot, poses, q_start, config.joint_path, q_hints=plan.q, q_views=plan.q)
     if not joint_path.ok:
-        messages.append(f"path IK: {joint_path.message}")
+        messages.append(f"{name} IK: {joint_path.message}")
     if joint_path.success.mean() < 0.5:
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q, original = bridge_jumps(joint_path.q, config.max_joint_step)
