@@ -262,11 +262,10 @@ def add_views(
                 break
             path, keep = None, keep - 1
         if path is None:
-            if not stop:
-                stop = "no reachable view sees the unobserved surface"
-                if plan.n_views >= 2:
-                    stop = (f"no reachable view of the unobserved surface fits the path budget ({budget_m:.2f} m, "
-                            f"{used_m:.2f} m used)")  # fmt: skip
+            if not stop:  # no planning error: no view, or none that fits the budget
+                stop = (f"no reachable view of the unobserved surface fits the path budget ({budget_m:.2f} m, "
+                        f"{used_m:.2f} m used)" if plan.n_views >= 2
+                        else "no reachable view sees the unobserved surface")  # fmt: skip
             break
         t0 = float(execution.frame_time[-1]) if len(execution.frame_time) else 0.0
         uncarved = ~_carved(prior.surface_points, frames, ex.carve_margin)  # what the frames so far left of M_p

@@ -192,7 +192,7 @@ def run_pipeline(
     except ValueError as err:
         recon = None
         messages.append(f"M_c has no surface to mesh: {err}")
-    estimate = online_estimate or surface_estimate(
+    estimate = online_estimate if online_estimate is not None else surface_estimate(
         (observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), recon, frames,
         OnlineViewsConfig(), config.execution.carve_margin, pc.table_height, lambda p: phi_at(final_map, p),
     )  # fmt: skip
