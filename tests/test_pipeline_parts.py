@@ -10,7 +10,7 @@ import pytest
 
 from osvp_jax import world
 from osvp_jax.frames import Frame, Intrinsics
-from osvp_jax.pipeline import PerceptionConfig, PerceptionError, current_surface, object_points, surface_sdf
+from osvp_jax.pipeline import PerceptionConfig, PerceptionError, current_surface, object_points, surface_box, surface_sdf
 from osvp_jax.pipeline import object_region, padded_length
 from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints, largest_cluster
 from osvp_jax.replan import analytic_sdf
@@ -119,6 +119,30 @@ def test_surface_sdf_matches_the_direct_formula_and_float64_distances(x64):
     # in float32 the distance is the float64 nearest distance to within 1 um
     nearest = np.linalg.norm(x[:, None] - pts[None], axis=-1).min(axis=1)
     np.testing.assert_allclose(np.abs(phi32(jnp.asarray(x, jnp.float32))), nearest, atol=1e-6)
+
+
+def test_surface_sdf_is_negative_only_inside_the_points_box_and_not_deeper_than_its_half_side():
+    """A thin leaf (a 10 x 10 cm patch at y = 0 whose normals face -y) in a loose region box: a point
+    20 cm on its +y side is behind the leaf, but outside the leaf's own box, so it is outside; in the
+    region box it would count as 20 cm deep. A cube of side 10 cm is negative at its centre (5 cm
+    deep), and a box no point of which lies deeper than 5 cm is never more negative."""
+    g = np.linspace(-0.05, 0.05, 41)
+    leaf = np.stack([np.repeat(g, 41), np.zeros(41 * 41), np.tile(g, 41) + 0.1], axis=1) + [0.5, 0.0, 0.0]
+    leaf_n = np.tile([0.0, -1.0, 0.0], (len(leaf), 1))
+    region = (np.array([0.2, -0.3, -0.2]), np.array([0.8, 0.3, 0.4]))
+    behind = jnp.array([[0.5, 0.2, 0.1]])
+    assert float(surface_sdf(leaf, leaf_n, box=region)(behind)[0]) < -0.19  # the loose box: "deep inside"
+    box = surface_box(np.concatenate([leaf, np.full((5, 3), 1e3)]), *region, margin=0.01)
+    np.testing.assert_allclose(box[0], [0.44, -0.01, 0.04], atol=1e-9)  # the padding far away is ignored
+    np.testing.assert_allclose(box[1], [0.56, 0.01, 0.16], atol=1e-9)
+    np.testing.assert_allclose(surface_sdf(leaf, leaf_n, box=box)(behind), 0.2, atol=1e-6)
+    cube = np.concatenate([np.roll(np.stack([np.repeat(g, 41), np.tile(g, 41), np.full(41 * 41, s * 0.05)], 1), k, 1)
+                           for k in range(3) for s in (-1.0, 1.0)])  # fmt: skip
+    cube_n = np.concatenate([np.roll(np.tile([0.0, 0.0, s], (41 * 41, 1)), k, 1) for k in range(3) for s in (-1.0, 1.0)])
+    phi = surface_sdf(cube, cube_n, box=surface_box(cube, -np.ones(3), np.ones(3), margin=0.0))
+    np.testing.assert_allclose(phi(jnp.zeros((1, 3))), -0.05, atol=1e-6)
+    tight = surface_sdf(cube, cube_n, box=(-np.full(3, 0.05), np.array([0.05, 0.05, 0.02])))  # deepest: 3.5 cm
+    assert float(tight(jnp.zeros((1, 3)))[0]) > 0.0
 
 
 def test_current_surface_prefers_observed_points_over_the_prior():
@@ -332,6 +356,7 @@ def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
     assert check_chunk(robot, q[0], q[1:5], q[1:5], sdf, 0.0, cfg) == ""
     assert "outside its limits" in check_chunk(robot, q[0], q[1:5], q[1:5] + [0, 0, 0, 5.0, 0, 0, 0], sdf, 0.0, cfg)
     assert "joint step" in check_chunk(robot, q[0], q[1:5] + 0.5, q[1:5] + 0.5, sdf, 0.0, cfg)
+    assert check_chunk(robot, q[0], q[1:5] + 0.5, q[1:5] + 0.5, sdf, 0.0, cfg, continuity=False) == ""
 
     def capture(q_i, time):
         T = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
@@ -352,6 +377,34 @@ def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
     stopped = run(0)  # no such round: the chunk through the ball is not executed, the robot stops before it
     assert stopped.stopped.startswith("stopped before waypoint") and stopped.n_chunks_rejected == 1
     assert stopped.waypoint_index.max() < len(q) - 1 and least_clearance(stopped) > 0.0  # the path so far, clear
+
+
+def test_a_chunk_failing_only_continuity_runs_as_a_checked_joint_space_move(robot):
+    """A 0.8 rad turn of the wrist between two waypoints, far from any surface: the chunk fails the
+    continuity check (and still does after its safety round), passes every other check, so the robot
+    does not stop but moves through the step in pieces of at most `interpolation_step`."""
+    from osvp_jax.pipeline import ExecutionConfig
+    from osvp_jax.pipeline.execute import execute_path
+    from osvp_jax.replan import EnergyConfig, ReplanConfig
+
+    q = np.asarray(robot.home, np.float64) + np.linspace(0.0, 0.3, 12)[:, None] * np.eye(7)[0]
+    q[6:, 6] += 0.8
+    center = np.asarray(robot.camera_pose(q[0]))[:3, 3] + [0.0, 0.0, -0.6]  # 60 cm below the camera
+    pts, nrm = _sphere_points(center, 0.03, 400)
+    cfg = ExecutionConfig(replan=ReplanConfig(window=10, stride=5, iters_per_window=2,
+                                              energy=EnergyConfig(sphere_queries=16, normal_gradient=False)),
+                          safety_rounds=1)  # fmt: skip
+
+    def capture(q_i, time):
+        T = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
+        return Frame(np.zeros((2, 2), np.float32), Intrinsics(1.0, 1.0, 1.0, 1.0, 2, 2), T, time)
+
+    region_map = _NoMap(center)
+    observed = ObservedPoints(region_map.region, PerceptionConfig())
+    ex = execute_path(q, robot, capture, region_map, observed, (pts, nrm), cfg, d_star=0.25, replan=True)
+    assert ex.stopped == "" and ex.waypoint_index[-1] == len(q) - 1
+    assert any("joint-space move" in m for m in ex.messages) and ex.n_chunks_rejected == 1
+    assert np.abs(np.diff(ex.q, axis=0)).max() <= cfg.interpolation_step + 1e-9  # the step, in pieces
 
 
 class _RevealedSurface:

@@ -3,7 +3,7 @@ windowed execution with online mapping and replanning. The world is read only th
 `capture(q, time) -> Frame` callable; the ground truth is never used here.
 """
 
-from osvp_jax.pipeline.blend import current_surface, surface_sdf
+from osvp_jax.pipeline.blend import current_surface, surface_box, surface_sdf
 from osvp_jax.pipeline.config import ExecutionConfig, OnlineViewsConfig, PerceptionConfig, PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path, padded_length
 from osvp_jax.pipeline.online_views import SurfaceEstimate, add_views, surface_estimate
@@ -14,5 +14,6 @@ __all__ = [
     "Capture", "Execution", "ExecutionConfig", "ObservedPoints", "OnlineViewsConfig", "SurfaceEstimate", "add_views",
     "surface_estimate", "PerceptionConfig", "PerceptionError",
     "PipelineConfig", "PipelineResult", "PlanContext", "PlanFn", "PlanningError", "current_surface", "execute_path",
-    "object_points", "object_region", "padded_length", "plan_ours", "prior_from_map", "run_pipeline", "surface_sdf",
+    "object_points", "object_region", "padded_length", "plan_ours", "prior_from_map", "run_pipeline", "surface_box",
+    "surface_sdf",
 ]  # fmt: skip

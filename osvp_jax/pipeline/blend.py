@@ -4,7 +4,8 @@ set of oriented surface points.
 
     S      = observed points (normals from M_c)  U  prior surface points farther than r_replace from them
     d(x)   = min_j ||x - s_j||, differentiated as sum_j w_j ||x - s_j|| with w = softmax(-||x - s_j|| / tau)
-    phi(x) = sign(sum_j w_j n_j . (x - s_j)) d(x)   (negative only inside the object's box)
+    phi(x) = sign(sum_j w_j n_j . (x - s_j)) d(x)   (negative only inside the object's box B, and
+             only where d(x) <= half B's shortest side: no point of an object is deeper inside it)
 
 (the value is the exact nearest distance; its gradient is that of the softmax-weighted distance, so
 the normal turns smoothly between neighbouring points instead of jumping).
@@ -28,7 +29,7 @@ from scipy.spatial import cKDTree
 FAR = 1e3  # [m] where padding points sit
 
 
-def _surface_phi(points_c, points_sq, normals, normal_offsets, center, tau, lo, hi, x):
+def _surface_phi(points_c, points_sq, normals, normal_offsets, center, tau, lo, hi, max_depth, x):
     """phi of the module docstring at x (N, 3), from the points relative to `center` (P, 3), their
     squared norms (P,), the normals (P, 3) and n_j . (s_j - center) (P,): the (N, P) distances come
     from one matrix product (|x|^2 + |s|^2 - 2 x.s, centred so float32 keeps ~0.1 um), and the side
@@ -44,14 +45,15 @@ def _surface_phi(points_c, points_sq, normals, normal_offsets, center, tau, lo, 
     side = jnp.sum(jnp.matmul(w, normals, precision=hi_prec) * xc, axis=1) - jnp.matmul(w, normal_offsets,
                                                                                          precision=hi_prec)  # fmt: skip
     inside_box = jnp.all((x >= lo) & (x <= hi), axis=1)  # only points in the object's box can be inside it
-    return jnp.where((side < 0) & inside_box, -dist, dist)
+    return jnp.where((side < 0) & inside_box & (dist <= max_depth), -dist, dist)
 
 
 def surface_sdf(points, normals, tau: float = 0.005, box=None) -> Partial:
     """phi: (N, 3) -> (N,) [m], the signed smooth distance to oriented points (P, 3) with unit normals
     (P, 3) (module docstring); a pytree-callable, so new points never recompile. box = (lo (3,),
     hi (3,)) [m]: a box that contains the object; outside it phi is never negative (a stray point
-    with a wrong normal cannot make a far camera 'inside'). Default: unbounded."""
+    with a wrong normal cannot make a far camera 'inside'), nor deeper than half its shortest side
+    (see `surface_box` for one fitted to the points). Default: unbounded."""
     pts = np.asarray(points, np.float32)
     nrm = np.asarray(normals, np.float32)
     if pts.ndim != 2 or pts.shape[1] != 3 or nrm.shape != pts.shape:
@@ -62,10 +64,24 @@ def surface_sdf(points, normals, tau: float = 0.005, box=None) -> Partial:
     real = np.abs(pts).max(axis=1) < FAR / 2 if len(pts) else np.zeros(0, bool)
     center = (0.5 * (lo + hi) if np.all(np.isfinite(lo) & np.isfinite(hi))
               else pts[real].mean(axis=0) if real.any() else np.zeros(3))  # fmt: skip
+    max_depth = 0.5 * float(np.min(hi - lo))
     pts_c = (pts - center).astype(np.float32)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     return Partial(_surface_phi, f32(pts_c), f32(np.sum(pts_c.astype(np.float64) ** 2, axis=1)), f32(nrm),
-                   f32(np.sum(nrm * pts_c, axis=1)), f32(center), f32(tau), f32(lo), f32(hi))  # fmt: skip
+                   f32(np.sum(nrm * pts_c, axis=1)), f32(center), f32(tau), f32(lo), f32(hi), f32(max_depth))  # fmt: skip
+
+
+def surface_box(points: np.ndarray, lo, hi, margin: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """The box (lo (3,), hi (3,)) [m] of the real (not padding) points (P, 3), grown by `margin` [m]
+    and kept within the region [lo, hi]: the object's box for `surface_sdf`. The region the map was
+    given is looser (it is grown around the first frame's points), and a point in it far from the
+    object, behind a thin part whose normals face away, would otherwise count as deep inside."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    real = pts[np.abs(pts).max(axis=1) < FAR / 2]
+    if not len(real):
+        return lo, hi
+    return np.clip(real.min(axis=0) - margin, lo, hi), np.clip(real.max(axis=0) + margin, lo, hi)
 
 
 def thin(points: np.ndarray, n: int) -> np.ndarray:
@@ -97,4 +113,4 @@ def current_surface(observed, observed_normals, prior_points, prior_normals, rep
     return pts, nrm, k, len(p_idx)
 
 
-__all__ = ["FAR", "current_surface", "surface_sdf", "thin"]
+__all__ = ["FAR", "current_surface", "surface_box", "surface_sdf", "thin"]

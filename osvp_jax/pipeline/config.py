@@ -48,7 +48,7 @@ class ExecutionConfig:
     surface_tau: float = 0.004  # [m] softness of its nearest distance
     speed: float = 0.1  # [m/s] camera speed along the path, slower where a joint would exceed its velocity limit
     safety_margin: float = 0.01  # [m] least predicted clearance of every collision sphere (map, table) in a chunk
-    max_waypoint_step: float = 0.3  # [rad] largest joint step between two waypoints of a chunk (continuity)
+    max_waypoint_step: float = 0.3  # [rad] longest joint step between two waypoints of a chunk (continuity check)
     safety_rounds: int = 4  # replanning rounds for a chunk that fails its check, before the robot stops
     safety_weight_scale: float = 10.0  # the collision, table, tension and curvature weights x this in those rounds
     # [rad] the robot moves along the joint-space line between waypoints; a longer step is executed in

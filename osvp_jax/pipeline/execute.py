@@ -9,7 +9,10 @@ chunk from when it enters the horizon until it is executed, so a correction foun
 sight of a surface is spread over the waypoints before the camera gets there; the paper's sliding
 window of 20 is `ExecutionConfig.paper()`. Each chunk is checked before it runs (`check_chunk`:
 joint limits, continuity, predicted clearance from the map and the table); one that fails is
-replanned with the collision and smoothness terms raised, and if it still fails the robot stops.
+replanned with the collision and smoothness terms raised, then the chunk as it was before its
+replanning is tried. If only continuity still fails (a joint step between two waypoints too long),
+the chunk runs as joint-space moves whose every pose passed the limits and clearance checks, timed
+within the joint velocity limits; if anything else fails the robot stops.
 The robot moves from waypoint to waypoint along the joint-space line; the poses it passes through
 on a long step are executed poses too (`interpolation_step`, `pose_spacing`), timed at the camera speed or slower
 where a joint would exceed its velocity limit. While a chunk is executed, frames are captured
@@ -36,7 +39,7 @@ import numpy as np
 from kinematics import fk
 from kinematics.model import Robot
 from osvp_jax.frames import Frame
-from osvp_jax.pipeline.blend import current_surface, surface_sdf
+from osvp_jax.pipeline.blend import current_surface, surface_box, surface_sdf
 from osvp_jax.pipeline.config import ExecutionConfig
 from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints
 from osvp_jax.replan import ReplanParams, analytic_sdf, gradient_descent, make_replanner
@@ -158,20 +161,21 @@ def _sphere_clearances(robot, q, sdf, table_height, skip: tuple[int, ...]):
 
 
 def check_chunk(robot, q_from: np.ndarray, q_waypoints: np.ndarray, q_through: np.ndarray, sdf, table_height: float,
-                config: ExecutionConfig) -> str:  # fmt: skip
+                config: ExecutionConfig, continuity: bool = True) -> str:  # fmt: skip
     """Why the chunk may not be executed ("" if it may): q_from (7,) where the robot is, q_waypoints
     (k, 7) the chunk's waypoints, q_through (m, 7) every pose the robot passes through on the way.
     Checks the joint limits, continuity (no step between waypoints over `max_waypoint_step` in a
-    joint) and the predicted clearance of every collision sphere from the current surface estimate
-    `sdf` and the table (link0 excepted) of at least `safety_margin` [m]. Joint velocities are kept
-    within Franka's limits by the timing (`step_time`), not checked here."""
+    joint; skipped if `continuity` is False) and the predicted clearance of every collision sphere
+    from the current surface estimate `sdf` and the table (link0 excepted) of at least
+    `safety_margin` [m]. Joint velocities are kept within Franka's limits by the timing
+    (`step_time`), not checked here."""
     lo, hi = np.asarray(robot.lower, np.float64), np.asarray(robot.upper, np.float64)
     out = (q_through < lo - 1e-6) | (q_through > hi + 1e-6)
     if out.any():
         i, j = (int(x) for x in np.argwhere(out)[0])
         return f"joint {j + 1} at {q_through[i, j]:.3f} rad is outside its limits [{lo[j]:.3f}, {hi[j]:.3f}]"
     step = np.abs(np.diff(np.concatenate([q_from[None], q_waypoints]), axis=0)).max(axis=1)
-    if step.size and step.max() > config.max_waypoint_step:
+    if continuity and step.size and step.max() > config.max_waypoint_step:
         return f"a joint step of {step.max():.2f} rad between two waypoints (> {config.max_waypoint_step} rad)"
     k = len(q_through)
     q_pad = np.concatenate([q_through, np.repeat(q_through[-1:], -k % 32, axis=0)])
@@ -185,12 +189,13 @@ def check_chunk(robot, q_from: np.ndarray, q_waypoints: np.ndarray, q_through: n
     return ""
 
 
-def _check(robot, q_work, steps, lo: int, stop: int, sdf, table_height: float, config: ExecutionConfig) -> str:
+def _check(robot, q_work, steps, lo: int, stop: int, sdf, table_height: float, config: ExecutionConfig,
+           continuity: bool = True) -> str:  # fmt: skip
     """`check_chunk` of the chunk [lo, stop) of q_work as the robot moves through it (`steps`)."""
     if not steps:
         return ""
     return check_chunk(robot, q_work[lo - 1], q_work[lo:stop], np.asarray([q for _, q in steps]), sdf, table_height,
-                       config)  # fmt: skip
+                       config, continuity)  # fmt: skip
 
 
 def step_time(dq: np.ndarray, travel: float, speed: float, velocity_limit: np.ndarray) -> float:
@@ -272,7 +277,7 @@ def execute_path(
         kept = ~carving.free
         pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), prior_surface[0][kept],
                                          prior_surface[1][kept], config.replace_radius, config.surface_size)  # fmt: skip
-        return surface_sdf(pts, nrm, config.surface_tau, box=(region.lo, region.hi))
+        return surface_sdf(pts, nrm, config.surface_tau, box=surface_box(pts, region.lo, region.hi))
 
     if replan:
         # init checks the path and builds the state; its SDF check runs at every collision sphere of
@@ -322,6 +327,9 @@ def execute_path(
                     q_work, state, steps, T_steps, problem = q_before, state_before, steps_b, T_b, ""
                     ed, eo = (np.asarray(x) for x in rp.errors(q_work, sdf, robot, d_star))
                     counts["reverted"] += 1
+            if problem and not _check(robot, q_work, steps, lo, stop, sdf, table_height, config, continuity=False):
+                problem = ""  # only continuity failed: the long steps run as checked joint-space moves
+                counts["joint_moves"] += 1
             timings["replan"] += time.perf_counter() - t_r
             if problem:
                 stopped = f"stopped before waypoint {lo} of {n}: {problem}"
@@ -374,6 +382,9 @@ def execute_path(
     if counts["reverted"]:
         messages.append(f"{counts['reverted']} chunks were executed as planned before their replanning (the "
                         "replanned one failed its check)")  # fmt: skip
+    if counts["joint_moves"]:
+        messages.append(f"{counts['joint_moves']} chunks kept a joint step over {config.max_waypoint_step} rad and ran "
+                        "it as a joint-space move (every pose checked for limits and clearance)")  # fmt: skip
     if counts["slowed"]:
         messages.append(f"{counts['slowed']} steps slowed below {config.speed} m/s by the joint velocity limits")
     if counts["rejected"]:

@@ -26,7 +26,7 @@ from osvp_jax.pipeline.views_path import PlanningError, path_through_views
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.frames import backproject
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_mask, object_region, prior_from_map
-from osvp_jax.pipeline.blend import surface_sdf
+from osvp_jax.pipeline.blend import surface_box, surface_sdf
 from osvp_jax.pipeline.perception import mirrored_points, segmented
 from osvp_jax.planner import Prior, ViewPlan, plan_views
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior, observed_part, phi_at
@@ -151,7 +151,7 @@ def run_pipeline(
     poses, joint_path, q_initial, original = views_path.poses, views_path.joint_path, views_path.q, views_path.original
     messages += list(views_path.messages)
     phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.execution.surface_tau,
-                            box=(region.lo, region.hi))
+                            box=surface_box(prior.surface_points, region.lo, region.hi))
     p_initial = np.asarray(robot.camera_pose(q_initial))[:, :3, 3]
     diagnostics = {
         "n_reconfigurations": count_jumps(np.concatenate([q_start[None], joint_path.q]), config.max_joint_step),
