@@ -7,11 +7,12 @@ home in the scene (its collision spheres are ray-cast too), noise-free and with 
 
     python benchmarks/camera.py [--objects bunny dragon] [--repeats 20] [--json out.json] [--quick]
 
-Prints a table and writes JSON records (fps = 1000 / median ms; min ms shows the spread on a busy machine). "build_s" is make_scene (load, normalise, MjSpec compile: the
-only compile this stage has); "first_ms" is the first frame at a resolution (ray directions cached
-after it). The ray cast is MuJoCo C on one CPU thread (its Python binding holds the GIL), so a GPU
-does not change it; the backend is reported for completeness. Ground truth: exact signed distance
-queries per second at 1 mm from the surface and uniformly in the inflated bounding box.
+Prints a table and writes JSON records (fps = 1000 / median ms; min ms shows the spread on a busy
+machine). "build_s" is make_scene (load, normalise, MjSpec compile: the only compile this stage
+has); "first_ms" is the first frame at a resolution (ray directions cached after it). The ray cast
+is MuJoCo C on one CPU thread (its Python binding holds the GIL), so a GPU does not change it; the
+backend is reported for completeness. Ground truth: exact signed distance queries per second at 1 mm
+from the surface and uniformly in the inflated bounding box.
 """
 
 from __future__ import annotations
@@ -27,11 +28,11 @@ from pathlib import Path
 # benchmarks/kinematics.py shares its name with the `kinematics` package: keep this folder off the path.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import numpy as np
 
-from osvp_jax import world  # noqa: E402
-from osvp_jax.frames import Intrinsics  # noqa: E402
+from osvp_jax import world
+from osvp_jax.frames import Intrinsics
 
 RESOLUTIONS = ((160, 120), (320, 240), (640, 480))
 
@@ -132,26 +133,43 @@ def main(argv=None) -> int:
     n_gt = 2000 if args.quick else args.gt_points
     objects = pick_objects(args.objects)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"backend {jax.default_backend()}, device {device_name()}, mujoco ray cast on 1 CPU thread, load average {load:.1f}")
-    print(f"{'object':<14} {'faces':>6} {'size':>9} {'valid':>6} {'build s':>8} {'first ms':>9} "
-          f"{'min ms':>7} {'median ms':>10} {'p90 ms':>8} {'fps':>7} {'noisy fps':>10}")  # fmt: skip
+    print(
+        f"backend {jax.default_backend()}, device {device_name()}, "
+        f"mujoco ray cast on 1 CPU thread, load average {load:.1f}"
+    )
+    print(
+        f"{'object':<14} {'faces':>6} {'size':>9} {'valid':>6} {'build s':>8} {'first ms':>9} "
+        f"{'min ms':>7} {'median ms':>10} {'p90 ms':>8} {'fps':>7} {'noisy fps':>10}"
+    )
     camera = []
     for name in objects:
         for r in bench_object(name, repeats, RESOLUTIONS):
             camera.append(r)
-            print(f"{r['object']:<14} {r['faces']:>6} {r['width']:>4}x{r['height']:<4} {r['valid_fraction']:>6.2f} "
-                  f"{r['build_s']:>8.2f} {r['first_ms']:>9.1f} {r['min_ms']:>7.1f} {r['median_ms']:>10.1f} {r['p90_ms']:>8.1f} "
-                  f"{r['fps']:>7.1f} {r['noisy_fps']:>10.1f}")  # fmt: skip
+            print(
+                f"{r['object']:<14} {r['faces']:>6} {r['width']:>4}x{r['height']:<4} {r['valid_fraction']:>6.2f} "
+                f"{r['build_s']:>8.2f} {r['first_ms']:>9.1f} {r['min_ms']:>7.1f} "
+                f"{r['median_ms']:>10.1f} {r['p90_ms']:>8.1f} "
+                f"{r['fps']:>7.1f} {r['noisy_fps']:>10.1f}"
+            )
     print(f"\nground truth (exact SDF), {n_gt} points:")
     print(f"{'object':<14} {'faces':>6} {'build s':>8} {'near pts/s':>11} {'bbox pts/s':>11}")
     gt = []
     for name in objects:
         r = bench_ground_truth(name, n_gt)
         gt.append(r)
-        print(f"{r['object']:<14} {r['faces']:>6} {r['build_s']:>8.3f} {r['near_points_per_s']:>11.0f} {r['box_points_per_s']:>11.0f}")
+        print(
+            f"{r['object']:<14} {r['faces']:>6} {r['build_s']:>8.3f} "
+            f"{r['near_points_per_s']:>11.0f} {r['box_points_per_s']:>11.0f}"
+        )
     if args.json:
-        meta = dict(backend=jax.default_backend(), device=device_name(), quick=args.quick, repeats=repeats,
-                    load_average=load, cpu_count=os.cpu_count())  # fmt: skip
+        meta = dict(
+            backend=jax.default_backend(),
+            device=device_name(),
+            quick=args.quick,
+            repeats=repeats,
+            load_average=load,
+            cpu_count=os.cpu_count(),
+        )
         with open(args.json, "w") as f:
             json.dump(dict(meta=meta, camera=camera, ground_truth=gt), f, indent=2)
         print(f"wrote {args.json}")

@@ -29,6 +29,7 @@ from pathlib import Path
 # benchmarks/kinematics.py shares its name with the `kinematics` package: keep this folder off the path.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
+
 def one_run(obj: str, method: str, seed: int, log) -> dict:
     """Run the main job once in this process; wall, compile and trace seconds per stage."""
     from osvp_jax import experiment
@@ -52,8 +53,13 @@ def one_run(obj: str, method: str, seed: int, log) -> dict:
     stages = {}
     for (name, t, c, cs, ts), (_, t1, c1, cs1, ts1) in zip(marks[:-1], marks[1:]):
         row = log.per_stage.get(name, {})
-        stages[name] = {"wall_s": t1 - t, "compiles": c1 - c, "cache_hits": row.get("cache_hits", 0),
-                        "compile_s": cs1 - cs, "trace_s": ts1 - ts}  # fmt: skip
+        stages[name] = {
+            "wall_s": t1 - t,
+            "compiles": c1 - c,
+            "cache_hits": row.get("cache_hits", 0),
+            "compile_s": cs1 - cs,
+            "trace_s": ts1 - ts,
+        }
     ex = out.result.execution
     return {
         "wall_s": time.perf_counter() - t0,
@@ -88,25 +94,50 @@ def child(args) -> None:
 
 
 def spawn(args, runs: int, out: Path) -> tuple[dict, float]:
-    cmd = [sys.executable, __file__, "--child-out", str(out), "--runs", str(runs), "--object", args.object,
-           "--method", args.method, "--seed", str(args.seed), "--cache-dir", str(args.cache_dir)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child-out",
+        str(out),
+        "--runs",
+        str(runs),
+        "--object",
+        args.object,
+        "--method",
+        args.method,
+        "--seed",
+        str(args.seed),
+        "--cache-dir",
+        str(args.cache_dir),
+    ]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True)
     return json.loads(out.read_text()), time.perf_counter() - t0
 
 
 def table(records: list[dict]) -> str:
-    head = "| run | stage | wall s | compile s | trace s | run s | compiles | hits |\n|---|---|---:|---:|---:|---:|---:|---:|"
+    head = (
+        "| run | stage | wall s | compile s | trace s | run s | compiles | hits |\n"
+        "|---|---|---:|---:|---:|---:|---:|---:|"
+    )
     lines = [head]
     for rec in records:
         for name, st in rec["stages"].items():
             run_s = st["wall_s"] - st["compile_s"] - st["trace_s"]
-            lines.append(f"| {rec['label']} | {name} | {st['wall_s']:.1f} | {st['compile_s']:.1f} | {st['trace_s']:.1f} | "
-                         f"{run_s:.1f} | {st['compiles']} | {st['cache_hits']} |")  # fmt: skip
-        tot = {k: sum(st[k] for st in rec["stages"].values()) for k in ("wall_s", "compile_s", "trace_s", "compiles", "cache_hits")}
-        lines.append(f"| {rec['label']} | **all** (process {rec['process_s']:.0f} s) | **{tot['wall_s']:.1f}** | "
-                     f"{tot['compile_s']:.1f} | {tot['trace_s']:.1f} | {tot['wall_s'] - tot['compile_s'] - tot['trace_s']:.1f} | "
-                     f"{tot['compiles']} | {tot['cache_hits']} |")  # fmt: skip
+            lines.append(
+                f"| {rec['label']} | {name} | {st['wall_s']:.1f} | {st['compile_s']:.1f} | {st['trace_s']:.1f} | "
+                f"{run_s:.1f} | {st['compiles']} | {st['cache_hits']} |"
+            )
+        tot = {
+            k: sum(st[k] for st in rec["stages"].values())
+            for k in ("wall_s", "compile_s", "trace_s", "compiles", "cache_hits")
+        }
+        lines.append(
+            f"| {rec['label']} | **all** (process {rec['process_s']:.0f} s) | **{tot['wall_s']:.1f}** | "
+            f"{tot['compile_s']:.1f} | {tot['trace_s']:.1f} | "
+            f"{tot['wall_s'] - tot['compile_s'] - tot['trace_s']:.1f} | "
+            f"{tot['compiles']} | {tot['cache_hits']} |"
+        )
     return "\n".join(lines)
 
 
@@ -131,7 +162,9 @@ def main(argv=None) -> int:
             args.cache_dir = Path(tmp) / "cache"
         first, first_s = spawn(args, 2, Path(tmp) / "first.json")
         cached, cached_s = spawn(args, 1, Path(tmp) / "cached.json")
-        identical = bool(np.array_equal(np.load(Path(tmp) / "first.json.q.npy"), np.load(Path(tmp) / "cached.json.q.npy")))
+        identical = bool(
+            np.array_equal(np.load(Path(tmp) / "first.json.q.npy"), np.load(Path(tmp) / "cached.json.q.npy"))
+        )
     records = [
         {"label": "first run", "process_s": first_s, **first["runs"][0]},
         {"label": "second run, same process", "process_s": float("nan"), **first["runs"][1]},
@@ -140,16 +173,27 @@ def main(argv=None) -> int:
     print(table(records))
     for rec in records:
         parts = ", ".join(f"{k} {v:.1f} s" for k, v in rec["execution_parts_s"].items())
-        print(f"{rec['label']}: execution {rec['stages'].get('execution', {}).get('wall_s', float('nan')):.1f} s "
-              f"({parts}; {rec['n_waypoints']} waypoints, {rec['n_frames']} frames), real-time factor "
-              f"{rec['realtime_factor']:.2f}")  # fmt: skip
+        print(
+            f"{rec['label']}: execution {rec['stages'].get('execution', {}).get('wall_s', float('nan')):.1f} s "
+            f"({parts}; {rec['n_waypoints']} waypoints, {rec['n_frames']} frames), real-time factor "
+            f"{rec['realtime_factor']:.2f}"
+        )
     print("most compiled in the first run (stage | function: compilations):")
     for name, n in list(records[0]["functions"].items())[:12]:
         print(f"  {name}: {n}")
     print(f"cached run's executed joint path bit-identical to the first: {identical}")
-    meta = {"backend": jax.default_backend(), "device": str(jax.devices()[0]), "jax": jax.__version__,
-            "python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine(),
-            "commit": _commit(), "object": args.object, "method": args.method, "seed": args.seed}  # fmt: skip
+    meta = {
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "machine": platform.machine(),
+        "commit": _commit(),
+        "object": args.object,
+        "method": args.method,
+        "seed": args.seed,
+    }
     args.json.write_text(json.dumps({"meta": meta, "identical": identical, "records": records}, indent=1))
     print(f"wrote {args.json}")
     return 0
@@ -157,8 +201,13 @@ def main(argv=None) -> int:
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=True).stdout.strip()  # fmt: skip
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 

@@ -91,8 +91,11 @@ def main():
     parser.add_argument("--json", type=str, default=None, help="write the records here")
     args = parser.parse_args()
     n_points = 500 if args.quick else 2000
-    config = PlannerConfig(view_space=ViewSpaceConfig(
-        n_surface_views=48 if args.quick else 128, n_sphere_views=24 if args.quick else 64, n_seeds=8))
+    config = PlannerConfig(
+        view_space=ViewSpaceConfig(
+            n_surface_views=48 if args.quick else 128, n_sphere_views=24 if args.quick else 64, n_seeds=8
+        )
+    )
     robot = kinematics.load_panda()
     stages = ["view_space", "visibility", "set_cover", "order", "interpolation", "ik_path"]
     records = []
@@ -101,13 +104,23 @@ def main():
         prior, source = load_prior(name, n_points)
         _, _, _, cold = run_once(robot, prior, config, 0.01)
         plan, poses, jp, warm = run_once(robot, prior, config, 0.01)
-        rec = dict(object=name, source=source, device=device, n_points=prior.n_points,
-                   n_candidates=plan.candidates.n_generated, n_reachable=len(plan.candidates) - 1,
-                   n_views=plan.n_views, cover_status=plan.cover.status if plan.cover else None,
-                   coverage=plan.coverage, n_uncoverable=plan.n_uncoverable, n_poses=len(poses),
-                   path_length_m=poses.length, ik_failed=int((~jp.success).sum()),
-                   run_s={s: warm[s] for s in stages},
-                   compile_s={s: max(0.0, cold[s] - warm[s]) for s in stages})
+        rec = dict(
+            object=name,
+            source=source,
+            device=device,
+            n_points=prior.n_points,
+            n_candidates=plan.candidates.n_generated,
+            n_reachable=len(plan.candidates) - 1,
+            n_views=plan.n_views,
+            cover_status=plan.cover.status if plan.cover else None,
+            coverage=plan.coverage,
+            n_uncoverable=plan.n_uncoverable,
+            n_poses=len(poses),
+            path_length_m=poses.length,
+            ik_failed=int((~jp.success).sum()),
+            run_s={s: warm[s] for s in stages},
+            compile_s={s: max(0.0, cold[s] - warm[s]) for s in stages},
+        )
         records.append(rec)
     print(f"device {device}; {n_points} surface points; times in s (warm run; compile = cold - warm)")
     print("| object | " + " | ".join(stages) + " | total | compile (view space, interp., IK) |")
@@ -116,14 +129,19 @@ def main():
         total = sum(r["run_s"].values())
         comp = ", ".join(f"{r['compile_s'][s]:.1f}" for s in ("view_space", "interpolation", "ik_path"))
         print(f"| {r['object']} | " + " | ".join(f"{r['run_s'][s]:.3f}" for s in stages) + f" | {total:.2f} | {comp} |")
-    print("| object | candidates | reachable | views | cover | coverage | uncoverable pts | poses | path m | IK failed |")
+    print(
+        "| object | candidates | reachable | views | cover | coverage | uncoverable pts | poses | path m | IK failed |"
+    )
     print("| --- |" + " ---: |" * 9)
     for r in records:
-        print(f"| {r['object']} | {r['n_candidates']} | {r['n_reachable']} | {r['n_views']} | {r['cover_status']} | "
-              f"{r['coverage']:.3f} | {r['n_uncoverable']} | {r['n_poses']} | {r['path_length_m']:.2f} | {r['ik_failed']} |")
+        print(
+            f"| {r['object']} | {r['n_candidates']} | {r['n_reachable']} | {r['n_views']} | {r['cover_status']} | "
+            f"{r['coverage']:.3f} | {r['n_uncoverable']} | {r['n_poses']} | "
+            f"{r['path_length_m']:.2f} | {r['ik_failed']} |"
+        )
     rng = np.random.default_rng(0)
     hk = []
-    for n in ((10, 14) if args.quick else (10, 12, 14, 16, 17, 18)):
+    for n in (10, 14) if args.quick else (10, 12, 14, 16, 17, 18):
         D = sphere_avoiding_distances(rng.normal(size=(n, 3)), np.zeros(3), 0.5)
         t0 = time.perf_counter()
         held_karp(D)

@@ -33,7 +33,11 @@ from kinematics import fk, jacobians
 
 def device_name() -> str:
     dev = jax.devices()[0]
-    return f"{dev.platform}:{getattr(dev, 'device_kind', '')}" if dev.platform != "cpu" else f"cpu:{platform.processor() or platform.machine()}"
+    return (
+        f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
+        if dev.platform != "cpu"
+        else f"cpu:{platform.processor() or platform.machine()}"
+    )
 
 
 def time_calls(fn, repeats: int) -> np.ndarray:
@@ -103,8 +107,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 20, 1024, 16384])
     parser.add_argument("--repeats", type=int, default=30, help="timed calls per cell (median and p90 over them)")
-    parser.add_argument("--mujoco-max-batch", type=int, default=1024,
-                        help="the C loop is linear in the batch: larger batches are timed on this many configurations")
+    parser.add_argument(
+        "--mujoco-max-batch",
+        type=int,
+        default=1024,
+        help="the C loop is linear in the batch: larger batches are timed on this many configurations",
+    )
     parser.add_argument("--mjx", choices=["auto", "on", "off"], default="auto", help="auto: only on a GPU")
     parser.add_argument("--quick", action="store_true", help="batches 1 and 1024, 10 repeats, no MJX")
     parser.add_argument("--json", type=str, default=None, help="write the records here")
@@ -121,7 +129,9 @@ def main(argv=None) -> int:
         Q = rng.uniform(np.asarray(robot.lower), np.asarray(robot.upper), size=(batch, 7)).astype(np.float32)
         peers = [("osvp-jax (JAX)", lambda: bench_jax(robot, Q, args.repeats), batch)]
         n_c = min(batch, args.mujoco_max_batch)
-        peers.append(("MuJoCo C loop", lambda: bench_mujoco_c(Q[:n_c].astype(np.float64), max(3, args.repeats // 3)), n_c))
+        peers.append(
+            ("MuJoCo C loop", lambda: bench_mujoco_c(Q[:n_c].astype(np.float64), max(3, args.repeats // 3)), n_c)
+        )
         if use_mjx:
             peers.append(("MJX", lambda: bench_mjx(Q, args.repeats), batch))
         for name, run, n in peers:
@@ -137,16 +147,26 @@ def main(argv=None) -> int:
                 )
             )
             r = records[-1]
-            print(f"{name:<16} batch {batch:>6}: {r['median_us_per_config']:10.4f} us/config (p90 {r['p90_us_per_config']:.4f}), compile {compile_s:.2f} s", flush=True)
+            print(
+                f"{name:<16} batch {batch:>6}: {r['median_us_per_config']:10.4f} us/config "
+                f"(p90 {r['p90_us_per_config']:.4f}), compile {compile_s:.2f} s",
+                flush=True,
+            )
 
     print(f"\ndevice: {device}, jax {jax.__version__}, backend {jax.default_backend()}")
     print(f"{'impl':<16} {'batch':>6} {'median us/config':>17} {'p90 us/config':>14} {'compile s':>10}")
     for r in records:
-        print(f"{r['impl']:<16} {r['batch']:>6} {r['median_us_per_config']:>17.4f} {r['p90_us_per_config']:>14.4f} {r['compile_s']:>10.2f}")
+        print(
+            f"{r['impl']:<16} {r['batch']:>6} {r['median_us_per_config']:>17.4f} "
+            f"{r['p90_us_per_config']:>14.4f} {r['compile_s']:>10.2f}"
+        )
     by = {(r["impl"], r["batch"]): r["median_us_per_config"] for r in records}
     for batch in args.batches:
         if ("MuJoCo C loop", batch) in by:
-            print(f"batch {batch}: JAX throughput = {by[('MuJoCo C loop', batch)] / by[('osvp-jax (JAX)', batch)]:.1f}x the MuJoCo C loop")
+            print(
+                f"batch {batch}: JAX throughput = "
+                f"{by[('MuJoCo C loop', batch)] / by[('osvp-jax (JAX)', batch)]:.1f}x the MuJoCo C loop"
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(records, f, indent=2)

@@ -30,7 +30,7 @@ from pathlib import Path
 # benchmarks/kinematics.py shares its name with the `kinematics` package: keep this folder off the path.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-import jax  # noqa: E402
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
@@ -110,10 +110,21 @@ def bench_one(rp, robot, sdf, params, devices, per_device, steps, n_rep, mode):
         raise RuntimeError("some replanning steps were rejected (non-finite); the timing is not meaningful")
     step_s = float(np.median(times)) / steps
     return dict(
-        backend=jax.default_backend(), device=device_name(devices), n_devices=len(devices), mode=mode,
-        per_device_batch=per_device, batch=B, window=WINDOW, n_waypoints=N_WAYPOINTS, steps_per_call=steps,
-        n_rep=n_rep, step_ms=1e3 * step_s, p90_step_ms=1e3 * float(np.percentile(times, 90)) / steps,
-        compile_s=compile_s, waypoint_updates_per_s=B * WINDOW / step_s, collectives=n_coll,
+        backend=jax.default_backend(),
+        device=device_name(devices),
+        n_devices=len(devices),
+        mode=mode,
+        per_device_batch=per_device,
+        batch=B,
+        window=WINDOW,
+        n_waypoints=N_WAYPOINTS,
+        steps_per_call=steps,
+        n_rep=n_rep,
+        step_ms=1e3 * step_s,
+        p90_step_ms=1e3 * float(np.percentile(times, 90)) / steps,
+        compile_s=compile_s,
+        waypoint_updates_per_s=B * WINDOW / step_s,
+        collectives=n_coll,
         out_sharding=str(out.q.sharding.spec) if hasattr(out.q.sharding, "spec") else str(out.q.sharding),
     )
 
@@ -144,10 +155,14 @@ def main(argv=None):
     rp = replan.make_replanner(replan.ReplanConfig(window=WINDOW, energy=energy))
     params = replan.ReplanParams(bound_center=jnp.asarray(OBJECT_CENTER), bound_radius=OBJECT_RADIUS)
     sdfs = make_sdfs()
-    print(f"backend {jax.default_backend()}, {device_name(all_devices)}; per-device batch {per_device}, "
-          f"window {WINDOW}, {steps} steps per call")  # fmt: skip
-    print(f"{'sdf':9s} {'mode':9s} {'devices':>7s} {'batch':>6s} {'step ms':>9s} {'compile s':>10s} "
-          f"{'wp-upd/s':>10s} {'efficiency':>10s} {'collectives':>11s}")  # fmt: skip
+    print(
+        f"backend {jax.default_backend()}, {device_name(all_devices)}; per-device batch {per_device}, "
+        f"window {WINDOW}, {steps} steps per call"
+    )
+    print(
+        f"{'sdf':9s} {'mode':9s} {'devices':>7s} {'batch':>6s} {'step ms':>9s} {'compile s':>10s} "
+        f"{'wp-upd/s':>10s} {'efficiency':>10s} {'collectives':>11s}"
+    )
     records = []
     for sdf_name in args.sdf.split(","):
         for mode in args.modes.split(","):

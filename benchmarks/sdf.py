@@ -34,10 +34,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from osvp_jax import sdf as S  # noqa: E402
-from osvp_jax.sdf import maps as M  # noqa: E402  (--profile times OnlineMap.update's parts)
-from osvp_jax.sdf import training as T  # noqa: E402
-from tests import sdf_scenes as sc  # noqa: E402  (analytic sphere/box renderer)
+from osvp_jax import sdf as S
+from osvp_jax.sdf import maps as M
+from osvp_jax.sdf import training as T
+from tests import sdf_scenes as sc
 
 
 def _block(x):
@@ -58,12 +58,29 @@ def _accuracy(sdf_map, shape, frames):
     return float(np.median(np.abs(phi))), float(np.median(ang))
 
 
-def bench_preset(name: str, cfg: S.MapConfig, frames, shape, quick: bool, cap: int | None,
-                 online_only: bool = False, profile: bool = False) -> dict:  # fmt: skip
-    out: dict = {"preset": name, "network": dataclasses.asdict(cfg.network), "samples": dataclasses.asdict(cfg.samples),
-                 "points_per_step": cfg.samples.points_per_step}  # fmt: skip
-    scale = lambda n: 1.0 if cap is None or n <= cap else n / cap  # noqa: E731
-    capped = lambda n: n if cap is None else min(n, cap)  # noqa: E731
+def bench_preset(
+    name: str,
+    cfg: S.MapConfig,
+    frames,
+    shape,
+    quick: bool,
+    cap: int | None,
+    online_only: bool = False,
+    profile: bool = False,
+) -> dict:
+    out: dict = {
+        "preset": name,
+        "network": dataclasses.asdict(cfg.network),
+        "samples": dataclasses.asdict(cfg.samples),
+        "points_per_step": cfg.samples.points_per_step,
+    }
+
+    def scale(n):
+        return 1.0 if cap is None or n <= cap else n / cap
+
+    def capped(n):
+        return n if cap is None else min(n, cap)
+
     n_prior = cfg.prior_steps
     out["prior_steps"] = n_prior
     if online_only:
@@ -168,8 +185,13 @@ def profile_updates(cfg: S.MapConfig, frames, shape) -> dict:
         info, t_update = _timed(om.update, f)
         if i == 0:
             continue
-        for k, v in (("frame_rays", t_rays), ("update_no_steps", t_fixed), ("keyframe_test", t_test),
-                     ("train_call", t_train), ("update", t_update)):  # fmt: skip
+        for k, v in (
+            ("frame_rays", t_rays),
+            ("update_no_steps", t_fixed),
+            ("keyframe_test", t_test),
+            ("train_call", t_train),
+            ("update", t_update),
+        ):
             ms[k].append(1e3 * v)
         if info.steps:
             ms["step"].append(1e3 * (t_update - t_rays - t_fixed) / info.steps)
@@ -206,11 +228,22 @@ def study(frames, shape, budget_s: float, target_mm: float, target_deg: float) -
                 break
             _, t = _timed(om.train, 25)
             t_train, steps = t_train + t, steps + 25
-        rows.append({"design": name, "points_per_step": cfg.samples.points_per_step, "extra_steps": steps,
-                     "train_s": t_train, "median_mm": 1e3 * err, "normal_deg": ang,
-                     "reached": bool(done)})  # fmt: skip
-        print(f"  {name:32s} {rows[-1]['train_s']:8.1f} s  {rows[-1]['median_mm']:.2f} mm  {ang:.1f} deg  "
-              f"(+{steps} steps{'' if rows[-1]['reached'] else ', budget spent'})", flush=True)  # fmt: skip
+        rows.append(
+            {
+                "design": name,
+                "points_per_step": cfg.samples.points_per_step,
+                "extra_steps": steps,
+                "train_s": t_train,
+                "median_mm": 1e3 * err,
+                "normal_deg": ang,
+                "reached": bool(done),
+            }
+        )
+        print(
+            f"  {name:32s} {rows[-1]['train_s']:8.1f} s  {rows[-1]['median_mm']:.2f} mm  {ang:.1f} deg  "
+            f"(+{steps} steps{'' if rows[-1]['reached'] else ', budget spent'})",
+            flush=True,
+        )
     return rows
 
 
@@ -224,8 +257,11 @@ def main(argv=None) -> int:
     ap.add_argument("--study-budget", type=float, default=300.0, help="seconds of training per candidate")
     ap.add_argument("--study-target-mm", type=float, default=1.0, help="median |phi| target [mm]")
     ap.add_argument("--study-target-deg", type=float, default=8.0, help="median normal error target [deg]")
-    ap.add_argument("--budget", default="none",
-                    help="comma list of MapConfig.max_steps_per_update values (none: no budget), each run per preset")
+    ap.add_argument(
+        "--budget",
+        default="none",
+        help="comma list of MapConfig.max_steps_per_update values (none: no budget), each run per preset",
+    )
     ap.add_argument("--matmul", default="none", help="comma list of NetworkConfig.matmul_dtype values: none, bfloat16")
     ap.add_argument("--online-only", action="store_true", help="skip the prior fit and the queries")
     ap.add_argument("--profile", action="store_true", help="also time the phases of OnlineMap.update [ms]")
@@ -238,8 +274,13 @@ def main(argv=None) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         ap.error("--max-steps must be >= 1")
     dev = jax.devices()[0]
-    env = {"backend": jax.default_backend(), "device": getattr(dev, "device_kind", str(dev)), "jax": jax.__version__,
-           "platform": platform.platform(), "cpu_count": __import__("os").cpu_count()}  # fmt: skip
+    env = {
+        "backend": jax.default_backend(),
+        "device": getattr(dev, "device_kind", str(dev)),
+        "jax": jax.__version__,
+        "platform": platform.platform(),
+        "cpu_count": __import__("os").cpu_count(),
+    }
     print(f"backend {env['backend']} ({env['device']}), jax {env['jax']}")
     shape = sc.Sphere()
     frames = sc.views(shape, 10, 80, 60)
@@ -257,34 +298,46 @@ def main(argv=None) -> int:
                 r = bench_preset(p, pc, frames, shape, args.quick, cap, args.online_only, args.profile)
                 r["budget"], r["matmul_dtype"] = budget, None if mm == "none" else mm
                 results.append(r)
-    hdr = (f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
-           f"{'(median)':>8s} {'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} {'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}")  # fmt: skip
+    hdr = (
+        f"{'preset':7s} {'pts/step':>8s} {'step':>9s} {'prior fit':>10s} {'(compile)':>9s} {'update':>8s} "
+        f"{'(median)':>8s} {'(max)':>7s} {'phi 1k':>8s} {'phi 100k':>9s} "
+        f"{'grad 1k':>8s} {'grad 100k':>9s} {'|phi| mm':>8s}"
+    )
     print(hdr)
     for r in results:
         mm = r.get("online_median_mm")
-        print(f"{r['preset']:7s} {r['points_per_step']:8d} {r['step_s'] * 1e3:7.1f}ms {r['prior_fit_s']:9.2f}s"
-              f"{'*' if r['prior_scaled'] else ' '}{r['prior_compile_s']:8.1f}s {r['update_mean_s']:7.3f}s"
-              f"{'*' if r['update_scaled'] else ' '}{r['update_median_s']:7.3f}s {r['update_max_s']:6.2f}s "
-              f"{r.get('query_phi_1000_s', np.nan) * 1e3:6.2f}ms {r.get('query_phi_100000_s', np.nan) * 1e3:7.1f}ms "
-              f"{r.get('query_phi_grad_1000_s', np.nan) * 1e3:6.2f}ms {r.get('query_phi_grad_100000_s', np.nan) * 1e3:7.1f}ms "
-              f"{'' if mm is None else f'{mm:8.2f}'}")  # fmt: skip
+        print(
+            f"{r['preset']:7s} {r['points_per_step']:8d} {r['step_s'] * 1e3:7.1f}ms {r['prior_fit_s']:9.2f}s"
+            f"{'*' if r['prior_scaled'] else ' '}{r['prior_compile_s']:8.1f}s {r['update_mean_s']:7.3f}s"
+            f"{'*' if r['update_scaled'] else ' '}{r['update_median_s']:7.3f}s {r['update_max_s']:6.2f}s "
+            f"{r.get('query_phi_1000_s', np.nan) * 1e3:6.2f}ms {r.get('query_phi_100000_s', np.nan) * 1e3:7.1f}ms "
+            f"{r.get('query_phi_grad_1000_s', np.nan) * 1e3:6.2f}ms "
+            f"{r.get('query_phi_grad_100000_s', np.nan) * 1e3:7.1f}ms "
+            f"{'' if mm is None else f'{mm:8.2f}'}"
+        )
     for r in results:
         fr, kf = r["update_frame_s"], r["update_keyframe_s"]
-        print(f"{r['preset']}: updates ordinary {'-' if fr is None else f'{fr * 1e3:.1f} ms'}, keyframe "
-              f"{'-' if kf is None else f'{kf * 1e3:.1f} ms'} ({r['n_keyframes']} of {len(r['steps_per_update'])}), max "
-              f"{r['update_max_s'] * 1e3:.1f} ms; steps per update {r['steps_per_update']}, pending after the stream "
-              f"{r['pending_after_stream']}; OnlineMap() {r['online_create_s']:.2f} s (compiles); budget {r['budget']}, "
-              f"matmul {r['matmul_dtype']}")  # fmt: skip
+        print(
+            f"{r['preset']}: updates ordinary {'-' if fr is None else f'{fr * 1e3:.1f} ms'}, keyframe "
+            f"{'-' if kf is None else f'{kf * 1e3:.1f} ms'} ({r['n_keyframes']} of {len(r['steps_per_update'])}), max "
+            f"{r['update_max_s'] * 1e3:.1f} ms; steps per update {r['steps_per_update']}, pending after the stream "
+            f"{r['pending_after_stream']}; OnlineMap() {r['online_create_s']:.2f} s (compiles); budget {r['budget']}, "
+            f"matmul {r['matmul_dtype']}"
+        )
     for r in results:
         if "profile_ms" in r:
-            print(f"{r['preset']} budget {r['budget']}: update phases, median ms: "
-                  + ", ".join(f"{k} {v:.2f}" for k, v in r["profile_ms"].items()))  # fmt: skip
+            print(
+                f"{r['preset']} budget {r['budget']}: update phases, median ms: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in r["profile_ms"].items())
+            )
     if any(r["prior_scaled"] or r["update_scaled"] for r in results):
         print(f"* scaled from --max-steps {args.max_steps} to the preset's step counts")
     out = {"benchmark": "sdf", "env": env, "quick": args.quick, "max_steps": args.max_steps, "results": results}
     if args.study:
-        print(f"study: training time to median |phi| <= {args.study_target_mm} mm and normals <= "
-              f"{args.study_target_deg} deg on the observed sphere surface (10 frames)")  # fmt: skip
+        print(
+            f"study: training time to median |phi| <= {args.study_target_mm} mm and normals <= "
+            f"{args.study_target_deg} deg on the observed sphere surface (10 frames)"
+        )
         out["study"] = study(frames, shape, args.study_budget, args.study_target_mm, args.study_target_deg)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

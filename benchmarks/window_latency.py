@@ -42,7 +42,7 @@ from pathlib import Path
 # benchmarks/kinematics.py shares its name with the `kinematics` package: keep this folder off the path.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-import jax  # noqa: E402
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -74,8 +74,11 @@ VARIANTS = {
 }
 NO_NULLSPACE = {"k8-fixed-normal-no-nullspace"}
 DEFAULT_VARIANTS = "exact,bounded,bounded-fixed-normal,k16-fixed-normal,k8-fixed-normal"
-REFERENCE = {name: ("exact" if v[1] else "exact-fixed-normal") for name, v in VARIANTS.items()
-             if (v[0] is not None or v[2]) and name not in NO_NULLSPACE}  # fmt: skip
+REFERENCE = {
+    name: ("exact" if v[1] else "exact-fixed-normal")
+    for name, v in VARIANTS.items()
+    if (v[0] is not None or v[2]) and name not in NO_NULLSPACE
+}
 NETWORK_REGION_HALF_EXTENT = 0.15  # [m], the map's region box around the object
 
 
@@ -145,10 +148,20 @@ def time_one(robot, sdf_name, sdf, variant, batch, compiled, state, params, comp
     median = float(np.median(times))
     k, normal_gradient, matmul_dtype = VARIANTS[variant]
     return dict(
-        device=device_name(), backend=jax.default_backend(), sdf=sdf_name, variant=variant, batch=batch,
-        window=WINDOW, sphere_queries=k, normal_gradient=normal_gradient, matmul_dtype=matmul_dtype,
-        median_ms=1e3 * median, p90_ms=1e3 * float(np.percentile(times, 90)), compile_s=compile_s,
-        waypoint_updates_per_s=batch * WINDOW / median, n_rep=len(times),
+        device=device_name(),
+        backend=jax.default_backend(),
+        sdf=sdf_name,
+        variant=variant,
+        batch=batch,
+        window=WINDOW,
+        sphere_queries=k,
+        normal_gradient=normal_gradient,
+        matmul_dtype=matmul_dtype,
+        median_ms=1e3 * median,
+        p90_ms=1e3 * float(np.percentile(times, 90)),
+        compile_s=compile_s,
+        waypoint_updates_per_s=batch * WINDOW / median,
+        n_rep=len(times),
         speedup_vs_paper=PAPER_S_PER_WINDOW_STEP / (median / batch),  # per window step
     )
 
@@ -165,11 +178,20 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="write the records (a JSON list) here")
     ap.add_argument("--batches", default=None, help="comma-separated batch sizes (default 1,64,1024)")
     ap.add_argument("--sdf", default="analytic,neural", help="comma-separated: analytic, neural")
-    ap.add_argument("--variants", default=None,
-                    help=f"comma-separated, of {sorted(VARIANTS)} (default {DEFAULT_VARIANTS}; --quick: exact, bounded)")
-    ap.add_argument("--compile-threads", type=int, default=1,
-                    help="compile the cases in this many threads first, then time them one by one")
-    ap.add_argument("--min-time", type=float, default=None, help="seconds of timed steps per case (default 1; quick 0.3)")
+    ap.add_argument(
+        "--variants",
+        default=None,
+        help=f"comma-separated, of {sorted(VARIANTS)} (default {DEFAULT_VARIANTS}; --quick: exact, bounded)",
+    )
+    ap.add_argument(
+        "--compile-threads",
+        type=int,
+        default=1,
+        help="compile the cases in this many threads first, then time them one by one",
+    )
+    ap.add_argument(
+        "--min-time", type=float, default=None, help="seconds of timed steps per case (default 1; quick 0.3)"
+    )
     args = ap.parse_args(argv)
     robot = kinematics.load_panda()
     batches = [int(b) for b in (args.batches or ("1" if args.quick else "1,64,1024")).split(",")]
@@ -184,9 +206,14 @@ def main(argv=None):
     for s, v, _ in cases:
         key = (s, VARIANTS[v][2])
         if key not in sdfs:
-            sdfs[key] = (analytic_sdf.sphere(OBJECT_CENTER.astype(np.float32), OBJECT_RADIUS) if s == "analytic"
-                         else neural_sdf(VARIANTS[v][2]))  # fmt: skip
-    sdf_of = lambda s, v: sdfs[(s, VARIANTS[v][2])]  # noqa: E731
+            sdfs[key] = (
+                analytic_sdf.sphere(OBJECT_CENTER.astype(np.float32), OBJECT_RADIUS)
+                if s == "analytic"
+                else neural_sdf(VARIANTS[v][2])
+            )
+
+    def sdf_of(s, v):
+        return sdfs[(s, VARIANTS[v][2])]
 
     lock = threading.Lock()
 
@@ -205,16 +232,31 @@ def main(argv=None):
         else:
             built = None
         records = []
-        print(f"backend {jax.default_backend()}, device {device_name()}; paper: {PAPER_S_PER_WINDOW_STEP * 1e3:.0f} ms per window step")
-        print(f"{'sdf':9s} {'variant':26s} {'batch':>6s} {'median ms':>10s} {'p90 ms':>9s} {'compile s':>10s} {'wp-upd/s':>11s} {'x paper':>8s} {'d(step)':>8s}")
+        print(
+            f"backend {jax.default_backend()}, device {device_name()}; "
+            f"paper: {PAPER_S_PER_WINDOW_STEP * 1e3:.0f} ms per window step"
+        )
+        print(
+            f"{'sdf':9s} {'variant':26s} {'batch':>6s} {'median ms':>10s} {'p90 ms':>9s} "
+            f"{'compile s':>10s} {'wp-upd/s':>11s} {'x paper':>8s} {'d(step)':>8s}"
+        )
         changes = {}
         for case in cases:
             s, v, b = case
             got = built[case] if built is not None else build(case)
             if isinstance(got, Exception):
                 msg = str(got).splitlines()[0][:200]
-                records.append(dict(device=device_name(), backend=jax.default_backend(), sdf=s, variant=v, batch=b,
-                                    window=WINDOW, error=msg))  # fmt: skip
+                records.append(
+                    dict(
+                        device=device_name(),
+                        backend=jax.default_backend(),
+                        sdf=s,
+                        variant=v,
+                        batch=b,
+                        window=WINDOW,
+                        error=msg,
+                    )
+                )
                 print(f"{s:9s} {v:26s} {b:6d} failed: {msg}", flush=True)
                 continue
             compiled, state, params, compile_s = got

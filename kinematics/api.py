@@ -27,7 +27,9 @@ def check_q(robot: Robot, q, name: str = "q", single: bool = False) -> jax.Array
         except (TypeError, ValueError) as err:
             raise ValueError(f"{name} must be an array of joint angles [rad], got {type(q).__name__}") from err
     if single and q.shape != (robot.n_dof,):
-        raise ValueError(f"{name} must be one configuration of shape ({robot.n_dof},) [rad], got shape {tuple(q.shape)}")
+        raise ValueError(
+            f"{name} must be one configuration of shape ({robot.n_dof},) [rad], got shape {tuple(q.shape)}"
+        )
     if q.ndim == 0 or q.shape[-1] != robot.n_dof:
         raise ValueError(
             f"{name} must have shape ({robot.n_dof},) or (..., {robot.n_dof}) for the {robot.n_dof} "

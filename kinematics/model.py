@@ -223,7 +223,9 @@ def load_robot(
     else:
         sphere_link, centers, radii = _load_spheres(Path(spheres_path), link_names)
 
-    arr = lambda x: jnp.asarray(np.asarray(x, dtype=np.float64), dtype=dtype)  # noqa: E731
+    def arr(x):
+        return jnp.asarray(np.asarray(x, dtype=np.float64), dtype=dtype)
+
     return Robot(
         R_parent_link=arr(R_parent_link),
         p_parent_link=arr(p_parent_link),

@@ -31,8 +31,7 @@ from scipy.spatial import cKDTree
 
 from osvp_jax.path import avoided_radius
 from osvp_jax.pipeline import PlanContext
-from osvp_jax.planner import ViewPlan, order_plan, reachable_candidates, set_cover
-from osvp_jax.planner import visibility_matrix, with_initial_view
+from osvp_jax.planner import ViewPlan, order_plan, reachable_candidates, set_cover, visibility_matrix, with_initial_view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,8 +60,13 @@ def _planner_config(ctx: PlanContext):
 
 
 def _sphere_candidates(ctx: PlanContext, n_views: int, radius: float):
-    vs = dataclasses.replace(ctx.config.planner_config().view_space, n_surface_views=0, n_sphere_views=n_views,
-                             hemisphere=True, sphere_radius=radius)  # fmt: skip
+    vs = dataclasses.replace(
+        ctx.config.planner_config().view_space,
+        n_surface_views=0,
+        n_sphere_views=n_views,
+        hemisphere=True,
+        sphere_radius=radius,
+    )
     cands = with_initial_view(ctx.robot, ctx.q_start, reachable_candidates(ctx.robot, ctx.prior, vs))
     A = visibility_matrix(cands.T_world_cam, ctx.prior, ctx.config.planner.visibility)
     return cands, A
@@ -79,17 +83,29 @@ def plan_dm_osvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
     seen_by = np.asarray(A.sum(axis=0)).ravel()
     constrained = seen_by > config.dm_min_seen
     if not constrained.any():
-        messages.append(f"no point is seen by more than {config.dm_min_seen} of {len(cands)} reachable candidates: "
-                        "every seen point is constrained")  # fmt: skip
+        messages.append(
+            f"no point is seen by more than {config.dm_min_seen} of {len(cands)} reachable candidates: "
+            "every seen point is constrained"
+        )
         constrained = seen_by > 0
-    cover = set_cover(A[:, np.flatnonzero(constrained)], k=config.dm_k, forced=(0,),
-                      time_limit=ctx.config.planner.cover_time_limit)  # fmt: skip
+    cover = set_cover(
+        A[:, np.flatnonzero(constrained)], k=config.dm_k, forced=(0,), time_limit=ctx.config.planner.cover_time_limit
+    )
     if cover.message != "optimal cover":
         messages.append(f"set cover ({cover.status}): {cover.message}")
     timings["set_cover"] = time.perf_counter() - t0
     messages.append(f"dm-osvp: {len(cands) - 1} of {config.dm_views} hemisphere views reachable at r = {radius:.3f} m")
-    return order_plan(cands, A, cover.selected, cover, ctx.prior, _planner_config(ctx), timings, messages,
-                      cover.status in ("time_limit", "greedy"))  # fmt: skip
+    return order_plan(
+        cands,
+        A,
+        cover.selected,
+        cover,
+        ctx.prior,
+        _planner_config(ctx),
+        timings,
+        messages,
+        cover.status in ("time_limit", "greedy"),
+    )
 
 
 def unobserved_points(prior_points: np.ndarray, observed: np.ndarray, tol: float) -> np.ndarray:
@@ -109,8 +125,17 @@ def plan_ma_scvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
     cands, A = _sphere_candidates(ctx, config.ma_views, radius)
     timings["view_space"] = time.perf_counter() - t0
     if len(cands) < 2:
-        return order_plan(cands, A, [0], None, ctx.prior, _planner_config(ctx), timings,
-                          ["ma-scvp: no reachable hemisphere view"], True)  # fmt: skip
+        return order_plan(
+            cands,
+            A,
+            [0],
+            None,
+            ctx.prior,
+            _planner_config(ctx),
+            timings,
+            ["ma-scvp: no reachable hemisphere view"],
+            True,
+        )
     t0 = time.perf_counter()
     pts = ctx.prior.surface_points
     unseen = unobserved_points(pts, ctx.observed.cloud(), config.observed_tol)
@@ -128,10 +153,22 @@ def plan_ma_scvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
     if cover.message != "optimal cover":
         messages.append(f"set cover ({cover.status}): {cover.message}")
     timings["set_cover"] = time.perf_counter() - t0
-    messages.append(f"ma-scvp: {len(cands) - 1} of {config.ma_views} hemisphere views reachable at r = {radius:.3f} m; "
-                    f"next-best view {nbv} sees {gain[nbv]} unobserved prior points")  # fmt: skip
-    return order_plan(cands, A, cover.selected, cover, ctx.prior, _planner_config(ctx), timings, messages,
-                      cover.status in ("time_limit", "greedy"), first=(0, nbv))  # fmt: skip
+    messages.append(
+        f"ma-scvp: {len(cands) - 1} of {config.ma_views} hemisphere views reachable at r = {radius:.3f} m; "
+        f"next-best view {nbv} sees {gain[nbv]} unobserved prior points"
+    )
+    return order_plan(
+        cands,
+        A,
+        cover.selected,
+        cover,
+        ctx.prior,
+        _planner_config(ctx),
+        timings,
+        messages,
+        cover.status in ("time_limit", "greedy"),
+        first=(0, nbv),
+    )
 
 
 __all__ = ["BaselineConfig", "clipped_radius", "plan_dm_osvp", "plan_ma_scvp", "unobserved_points"]

@@ -62,13 +62,13 @@ from pathlib import Path
 
 from osvp_jax import files
 
-#: The metrics every trial reports (NaN when failed). Units: m, m, 1 (1 - cos), 1/m^2, m^2, m,
-#: fraction, m, count, s, s, m, m, count, count, count, 0/1. clearance_m is the robot's least distance from
-#: the object (negative: it touched it); max_abs_e_dist_m the largest |e_dist| over the executed
-#: poses after the first 10 cm of path; n_reconfigurations the initial path's IK branch switches; n_chunks_rejected the chunks that
-#: failed their check before execution; joint_limit_violations executed poses outside the limits;
-#: stopped_early 1 where the robot stopped before the path's end (a chunk failed its check twice);
-#: coverage_estimate the planner's own estimate of coverage at the end (no ground truth, see
+#: The metrics every trial reports (NaN when failed). Units: m, m, 1 (1 - cos), 1/m^2, m^2, m, fraction,
+#: m, count, s, s, m, m, count, count, count, 0/1. clearance_m is the robot's least distance from the
+#: object (negative: it touched it); max_abs_e_dist_m the largest |e_dist| over the executed poses after
+#: the first 10 cm of path; n_reconfigurations the initial path's IK branch switches; n_chunks_rejected
+#: the chunks that failed their check before execution; joint_limit_violations executed poses outside
+#: the limits; stopped_early 1 where the robot stopped before the path's end (a chunk failed its check
+#: twice); coverage_estimate the planner's own estimate of coverage at the end (no ground truth, see
 #: pipeline.online_views). Campaigns recorded before a metric existed read as NaN there.
 METRIC_KEYS = (
     "path_length_m",
@@ -95,12 +95,28 @@ COLUMNS = ("object", "method", "seed", "status", *METRIC_KEYS, "reason")
 #: The methods of Table I: ours and the two baselines (as their papers describe them: straight paths,
 #: images at the views), then the ablations: the paper's sliding window of 20, our initial path
 #: executed as planned, and the baselines joined by our SLERP path with video capture.
-VALID_METHODS = ("ours", "dm-osvp", "ma-scvp", "ours-online", "ours-paper", "ours-no-replan", "dm-osvp-video", "ma-scvp-video")
+VALID_METHODS = (
+    "ours",
+    "dm-osvp",
+    "ma-scvp",
+    "ours-online",
+    "ours-paper",
+    "ours-no-replan",
+    "dm-osvp-video",
+    "ma-scvp-video",
+)
 STATUSES = ("ok", "failed")
 
-_DISPLAY = {"ours": "Ours", "ours-online": "Ours + online views", "dm-osvp": "DM-OSVP", "ma-scvp": "MA-SCVP", "ours-paper": "Ours, paper's window (20)",
-            "ours-no-replan": "Ours without replanning", "dm-osvp-video": "DM-OSVP, our path and video",
-            "ma-scvp-video": "MA-SCVP, our path and video"}
+_DISPLAY = {
+    "ours": "Ours",
+    "ours-online": "Ours + online views",
+    "dm-osvp": "DM-OSVP",
+    "ma-scvp": "MA-SCVP",
+    "ours-paper": "Ours, paper's window (20)",
+    "ours-no-replan": "Ours without replanning",
+    "dm-osvp-video": "DM-OSVP, our path and video",
+    "ma-scvp-video": "MA-SCVP, our path and video",
+}
 # Table I's columns (the paper prints CD's unit as m^-2; CD as defined is a mean squared distance, m^2).
 _TABLE_I = (
     ("path_length_m", "L̄ ± SD [m]"),
@@ -244,8 +260,11 @@ def _is_campaign_header(header: Sequence[str]) -> bool:
     """COLUMNS, or those of a campaign recorded before some metrics existed (COLUMNS less some of
     METRIC_KEYS, in order): its rows read with NaN for the missing metrics."""
     metrics = list(header[4:-1])
-    return (tuple(header[:4]) == COLUMNS[:4] and header[-1:] == ["reason"]
-            and metrics == [k for k in METRIC_KEYS if k in metrics])  # fmt: skip
+    return (
+        tuple(header[:4]) == COLUMNS[:4]
+        and header[-1:] == ["reason"]
+        and metrics == [k for k in METRIC_KEYS if k in metrics]
+    )
 
 
 def _parse_rows(text: str, path: Path) -> list[dict]:
@@ -349,7 +368,9 @@ def _group(rows: Sequence[Mapping], method: str) -> dict:
         # share of the ok trials (with the metric) whose camera was more than 5 cm off d* somewhere
         "share_far": _share(_float(r["max_abs_e_dist_m"]) for r in ok),
         "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: (-kv[1], kv[0]))),
-        "n_violating": sum(_float(r["joint_limit_violations"]) > 0 for r in ok),  # trials with a pose outside the limits
+        "n_violating": sum(
+            _float(r["joint_limit_violations"]) > 0 for r in ok
+        ),  # trials with a pose outside the limits
         "n_rejecting": sum(_float(r["n_chunks_rejected"]) > 0 for r in ok),  # trials with a chunk rejected
         "n_stopped": sum(_float(r["stopped_early"]) > 0 for r in ok),  # trials whose robot stopped before the end
         "chunks_rejected": int(math.fsum(v for r in ok if math.isfinite(v := _float(r["n_chunks_rejected"])))),
@@ -360,7 +381,7 @@ FAR_E_DIST = 0.05  # [m] a trial whose max |e_dist| exceeds this counts in Table
 
 
 def _share(values) -> str:
-    """"k / n (p%)" of the finite values above FAR_E_DIST; "–" without any."""
+    """ "k / n (p%)" of the finite values above FAR_E_DIST; "–" without any."""
     v = [x for x in values if math.isfinite(x)]
     if not v:
         return "–"
@@ -368,11 +389,14 @@ def _share(values) -> str:
     return f"{k} / {len(v)} ({100.0 * k / len(v):.0f}%)"
 
 
-def summarize(rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None) -> dict:
+def summarize(
+    rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None
+) -> dict:
     """Per method, over the ok trials of all objects pooled ("overall") and of each object: n_ok,
     n_failed, and mean, SD (sample, ddof=1; None for fewer than 2) and n of every metric (non-finite
-    values left out), n_contact (ok trials with clearance_m < 0), and the failure reasons and their counts. Orders: `methods` (default: Table
-    I's, then the others sorted) and `objects` (default sorted); groups without rows are left out."""
+    values left out), n_contact (ok trials with clearance_m < 0), and the failure reasons and their
+    counts. Orders: `methods` (default: Table I's, then the others sorted) and `objects` (default
+    sorted); groups without rows are left out."""
     methods, objects = _orders(rows, methods, objects)
     out = {"methods": methods, "objects": objects, "n_rows": len(rows), "overall": {}, "per_object": {}}
     for m in methods:
@@ -406,7 +430,9 @@ def _markdown(groups: Mapping[str, dict], columns) -> list[str]:
     return lines
 
 
-def format_table(rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None) -> str:
+def format_table(
+    rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None
+) -> str:
     """Table I of the paper as Markdown: rows = methods, columns = L [m], MDE [m], MOE, PDSA [1/m²],
     CD [m²], each "mean ± SD" over the ok trials (SD sample, "–" for fewer than 2), with the counts
     of ok and failed trials; then the further metrics (CD as a distance, coverage, the robot's clearance
@@ -434,12 +460,22 @@ def _reliability(groups: Mapping[str, dict]) -> list[str]:
     """Per method: trials, failures by reason, and the ok trials in contact, with a joint-limit
     violation, with a chunk rejected by the pre-execution check (and how many chunks), or whose
     robot stopped before the path's end."""
-    lines = ["| Method | trials | failed (by reason) | in contact | with limit violations | with chunks rejected (chunks) | stopped early |",
-             "|---|---:|---|---:|---:|---:|---:|"]  # fmt: skip
+    lines = [
+        "| Method | trials | failed (by reason) | in contact | with limit violations | "
+        "with chunks rejected (chunks) | stopped early |",
+        "|---|---:|---|---:|---:|---:|---:|",
+    ]
     for m, g in groups.items():
         reasons = "; ".join(f"{n} × {reason or 'no reason given'}" for reason, n in g["failure_reasons"].items())
-        cells = [_DISPLAY.get(m, m), str(g["n_ok"] + g["n_failed"]), f"{g['n_failed']}" + (f": {reasons}" if reasons else ""),
-                 str(g["n_contact"]), str(g["n_violating"]), f"{g['n_rejecting']} ({g['chunks_rejected']})", str(g["n_stopped"])]  # fmt: skip
+        cells = [
+            _DISPLAY.get(m, m),
+            str(g["n_ok"] + g["n_failed"]),
+            f"{g['n_failed']}" + (f": {reasons}" if reasons else ""),
+            str(g["n_contact"]),
+            str(g["n_violating"]),
+            f"{g['n_rejecting']} ({g['chunks_rejected']})",
+            str(g["n_stopped"]),
+        ]
         lines.append("| " + " | ".join(cell.replace("|", "/") for cell in cells) + " |")
     return lines
 
@@ -488,7 +524,7 @@ def _execute(trial_fn: TrialFn, obj: str, method: str, seed: int, trial_dir: str
         error_file.unlink()
     try:
         return make_row(obj, method, seed, trial_fn(obj, method, seed, tdir))
-    except Exception as err:  # noqa: BLE001 - any failure of a trial is recorded, and the campaign goes on
+    except Exception as err:  # any failure of a trial is recorded, and the campaign goes on
         error_file.write_text(traceback.format_exc())
         return make_row(obj, method, seed, {"status": "failed", "reason": f"{type(err).__name__}: {err}"})
 
@@ -653,7 +689,11 @@ def rewrite_results(out_dir: str | os.PathLike, rows: Sequence[Mapping], *, meth
         _write_rows(csv_path, rows)
         write_table(rows, out_dir / "table.md", methods=methods, objects=objects)
         old = out_dir / "summary.json"
-        keep = {k: v for k, v in (json.loads(old.read_text()) if old.exists() else {}).items() if k in ("n_planned", "complete")}
+        keep = {
+            k: v
+            for k, v in (json.loads(old.read_text()) if old.exists() else {}).items()
+            if k in ("n_planned", "complete")
+        }
         write_summary(rows, old, methods=methods, objects=objects, extra=keep)
     return csv_path
 
@@ -704,7 +744,7 @@ def run_campaign(
     if workers > 1:
         try:
             pickle.dumps(trial_fn)
-        except Exception as err:  # noqa: BLE001 - pickle raises several types
+        except Exception as err:  # pickle raises several types
             raise ValueError(
                 "trial_fn must be picklable when workers > 1 (a module-level function or a "
                 f"functools.partial of one): {type(err).__name__}: {err}"
@@ -740,7 +780,9 @@ def run_campaign(
             )
             return plan_rows
 
-        bar = _progress_bar(len(plan), n_skipped, sum(r["status"] == "failed" for k, r in done.items() if k in order), progress)
+        bar = _progress_bar(
+            len(plan), n_skipped, sum(r["status"] == "failed" for k, r in done.items() if k in order), progress
+        )
         n_run = 0
         completed = False
         try:

@@ -73,7 +73,9 @@ def cmd_robot(args: argparse.Namespace) -> int:
             )
         )
         return 0
-    print(f"Franka Emika Panda ({kinematics.PANDA_MJCF.name}), {robot.n_dof} joints, {robot.n_spheres} collision spheres")
+    print(
+        f"Franka Emika Panda ({kinematics.PANDA_MJCF.name}), {robot.n_dof} joints, {robot.n_spheres} collision spheres"
+    )
     print(f"{'joint':<8} {'lower [rad]':>12} {'upper [rad]':>12} {'|qdot| max [rad/s]':>19} {'q [rad]':>9}")
     for name, lo, hi, v, qi in zip(robot.joint_names, lower, upper, vel, np.asarray(q)):
         print(f"{name:<8} {lo:>12.4f} {hi:>12.4f} {v:>19.3f} {qi:>9.4f}")
@@ -107,8 +109,13 @@ def _stage_printer(quiet: bool):
                 print(f"[{time.perf_counter() - t0:6.1f} s] {stage}", file=sys.stderr, flush=True)
         if total is not None:
             if state["bar"] is None:
-                state["bar"] = tqdm(total=total, desc=f"[{time.perf_counter() - t0:6.1f} s] {stage}", unit="wp",
-                                    file=sys.stderr, leave=True)  # fmt: skip
+                state["bar"] = tqdm(
+                    total=total,
+                    desc=f"[{time.perf_counter() - t0:6.1f} s] {stage}",
+                    unit="wp",
+                    file=sys.stderr,
+                    leave=True,
+                )
             state["bar"].update(done - state["bar"].n)
 
     return progress
@@ -185,8 +192,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     _enable_cache("run", args.compile_cache)
     progress = _stage_printer(args.quiet)
-    outcome = experiment.run_trial(obj, args.method, args.seed, out, _trial_config(args), progress=progress,
-                                   plots=not args.no_plots)  # fmt: skip
+    outcome = experiment.run_trial(
+        obj, args.method, args.seed, out, _trial_config(args), progress=progress, plots=not args.no_plots
+    )
     if outcome.status == "ok" and not args.no_report:
         progress("report")
         from osvp_jax import report
@@ -199,11 +207,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"(details in {out / 'error.txt'})", file=sys.stderr)
         return 1
     m = outcome.metrics
-    print(f"{outcome.object} / {args.method} / seed {args.seed}: {m['n_views']} views, path {m['path_length_m']:.2f} m, "
-          f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
-          f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, "
-          f"max |e_dist| {m['max_abs_e_dist_m'] * 1e3:.0f} mm after 10 cm, {m['n_reconfigurations']} reconfigurations, "
-          f"{m['total_s']:.0f} s, real-time factor {m['realtime_factor']:.2f}")  # fmt: skip
+    print(
+        f"{outcome.object} / {args.method} / seed {args.seed}: {m['n_views']} views, path {m['path_length_m']:.2f} m, "
+        f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
+        f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, "
+        f"max |e_dist| {m['max_abs_e_dist_m'] * 1e3:.0f} mm after 10 cm, {m['n_reconfigurations']} reconfigurations, "
+        f"{m['total_s']:.0f} s, real-time factor {m['realtime_factor']:.2f}"
+    )
     if outcome.result.execution.stopped:
         print(f"the robot {outcome.result.execution.stopped}")
     print(f"outputs in {out}/: " + ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())))
@@ -225,8 +235,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out) if args.out else Path(args.dir) / replay.default_video_name()
     n = replay.replay(run, out, config, progress=not args.quiet)
-    print(f"{out}: {n} frames at {config.fps:g} fps ({n / config.fps:.1f} s, {config.speedup:g}x the run's pace; "
-          f"MUJOCO_GL={backend})")  # fmt: skip
+    print(
+        f"{out}: {n} frames at {config.fps:g} fps ({n / config.fps:.1f} s, {config.speedup:g}x the run's pace; "
+        f"MUJOCO_GL={backend})"
+    )
     return 0
 
 
@@ -255,7 +267,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(f"osvp-jax bench: {err}", file=sys.stderr)
             return 2
         print(Path(args.out, "table.md").read_text())
-        print(f"re-measured {sum(r['status'] == 'ok' for r in rows)} ok trials; results in {Path(args.out, 'results.csv')}")
+        print(
+            f"re-measured {sum(r['status'] == 'ok' for r in rows)} ok trials; "
+            f"results in {Path(args.out, 'results.csv')}"
+        )
         return 0
     if not _writable("bench", Path(args.out)):
         return 2
@@ -266,24 +281,38 @@ def cmd_bench(args: argparse.Namespace) -> int:
             os.environ["OSVP_JAX_OBJECTS"] = str(Path(args.objects).resolve())  # workers inherit it
         trial_fn = functools.partial(experiment.campaign_trial, config=_trial_config(args))
         seeds = list(range(args.first_seed, args.first_seed + args.trials))
-        result = campaign.run_campaign(objects, methods, args.trials, args.out, trial_fn, seeds=seeds,
-                                       workers=args.workers, progress=not args.quiet, retry_failed=args.retry_failed,
-                                       compile_cache_dir=_enable_cache("bench", args.compile_cache) or False)  # fmt: skip
+        result = campaign.run_campaign(
+            objects,
+            methods,
+            args.trials,
+            args.out,
+            trial_fn,
+            seeds=seeds,
+            workers=args.workers,
+            progress=not args.quiet,
+            retry_failed=args.retry_failed,
+            compile_cache_dir=_enable_cache("bench", args.compile_cache) or False,
+        )
     except ValueError as err:
         print(f"osvp-jax bench: {err}", file=sys.stderr)
         return 2
     print(Path(result.table_md).read_text())
-    print(f"{result.n_ok} ok, {result.n_failed} failed ({result.n_run} run now, {result.n_skipped} done before); "
-          f"results in {result.results_csv}")  # fmt: skip
+    print(
+        f"{result.n_ok} ok, {result.n_failed} failed ({result.n_run} run now, {result.n_skipped} done before); "
+        f"results in {result.results_csv}"
+    )
     return 0
 
 
 def _cache_option(parser: argparse.ArgumentParser, why: str) -> None:
     from osvp_jax.compile_cache import ENV, default_dir
 
-    parser.add_argument("--compile-cache", metavar="DIR|off",
-                        help=f"JAX's persistent compilation cache ({why}; default: ${ENV}, else "
-                             f"{str(default_dir()).replace(str(Path.home()), '~')}; 'off' disables it)")  # fmt: skip
+    parser.add_argument(
+        "--compile-cache",
+        metavar="DIR|off",
+        help=f"JAX's persistent compilation cache ({why}; default: ${ENV}, else "
+        f"{str(default_dir()).replace(str(Path.home()), '~')}; 'off' disables it)",
+    )
 
 
 def _enable_cache(command: str, spec: str | None):
@@ -337,16 +366,24 @@ def build_parser() -> argparse.ArgumentParser:
         "object_world.ply, reconstruction.ply, camera_paths.png, errors.png and report.html (open it in a browser).",
     )
     what = run.add_mutually_exclusive_group()
-    what.add_argument("--object", default="toy_duck", metavar="NAME",
-                      help="a built-in object (toy_duck, potted_plant, mug, sphere, box) or a name of "
-                      "../shared/objects/objects.json (default: toy_duck)")  # fmt: skip
+    what.add_argument(
+        "--object",
+        default="toy_duck",
+        metavar="NAME",
+        help="a built-in object (toy_duck, potted_plant, mug, sphere, box) or a name of "
+        "../shared/objects/objects.json (default: toy_duck)",
+    )
     what.add_argument("--mesh", metavar="FILE", help="a mesh file (any format trimesh reads), up axis +z, in metres")
     run.add_argument("--size", type=_positive_float, metavar="M", help="scale the object's longest extent to M metres")
     run.add_argument("--method", choices=METHODS, default="ours", help="view planner (default: ours)")
     run.add_argument("--seed", type=_natural, default=0, help="initial view and all randomness (default: 0)")
     run.add_argument("--out", default="osvp_run", metavar="DIR", help="output folder (default: osvp_run)")
-    run.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
-    run.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
+    run.add_argument(
+        "--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)"
+    )
+    run.add_argument(
+        "--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)"
+    )
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--no-report", action="store_true", help="skip report.html (see `osvp-jax report`)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
@@ -362,24 +399,43 @@ def build_parser() -> argparse.ArgumentParser:
         "again to resume after an interruption. Writes DIR/table.md (mean and SD per metric and method, like the "
         "paper's Table I) and DIR/summary.json; each trial's outputs are under DIR/trials/.",
     )
-    bench.add_argument("--objects", default="toy_duck,mug,potted_plant", metavar="NAMES|DIR",
-                       help="comma-separated object names, or a folder (its objects.json, else its mesh files)")  # fmt: skip
+    bench.add_argument(
+        "--objects",
+        default="toy_duck,mug,potted_plant",
+        metavar="NAMES|DIR",
+        help="comma-separated object names, or a folder (its objects.json, else its mesh files)",
+    )
     bench.add_argument("--trials", type=int, default=3, metavar="N", help="initial views per object (default: 3)")
-    bench.add_argument("--first-seed", type=_natural, default=0, metavar="S",
-                       help="trial i uses seed S + i (default: 0): tune on seeds 0-1, report on 100 and up")
-    bench.add_argument("--methods", default=",".join(METHODS[:3]),
-                       help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(METHODS[:3])}: Table I's "
-                            "main rows; the others are ablations)")  # fmt: skip
+    bench.add_argument(
+        "--first-seed",
+        type=_natural,
+        default=0,
+        metavar="S",
+        help="trial i uses seed S + i (default: 0): tune on seeds 0-1, report on 100 and up",
+    )
+    bench.add_argument(
+        "--methods",
+        default=",".join(METHODS[:3]),
+        help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(METHODS[:3])}: Table I's "
+        "main rows; the others are ablations)",
+    )
     bench.add_argument("--out", default="osvp_bench", metavar="DIR", help="output folder (default: osvp_bench)")
     bench.add_argument("--workers", type=int, default=1, metavar="N", help="trials run in parallel processes")
     bench.add_argument("--retry-failed", action="store_true", help="rerun the trials recorded as failed")
     _cache_option(bench, "the workers share it")
-    bench.add_argument("--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)")
-    bench.add_argument("--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)")
-    bench.add_argument("--remeasure", action="store_true",
-                       help="run nothing: recompute L, MDE, MOE and the robot's clearance of the trials recorded in "
-                       "--out from their trajectories with today's metrics (PDSA, CD, coverage as recorded), and "
-                       "rewrite results.csv and table.md (for a campaign recorded before a metric changed)")  # fmt: skip
+    bench.add_argument(
+        "--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)"
+    )
+    bench.add_argument(
+        "--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)"
+    )
+    bench.add_argument(
+        "--remeasure",
+        action="store_true",
+        help="run nothing: recompute L, MDE, MOE and the robot's clearance of the trials recorded in "
+        "--out from their trajectories with today's metrics (PDSA, CD, coverage as recorded), and "
+        "rewrite results.csv and table.md (for a campaign recorded before a metric changed)",
+    )
     bench.add_argument("--quiet", action="store_true", help="no progress bar")
     _debug_option(bench)
     bench.set_defaults(func=cmd_bench)
@@ -395,13 +451,26 @@ def build_parser() -> argparse.ArgumentParser:
         "imageio-ffmpeg (pip install 'osvp-jax[replay]'), else the video is a GIF.",
     )
     replay.add_argument("dir", metavar="DIR", help="the folder `osvp-jax run --out DIR` wrote")
-    replay.add_argument("--out", metavar="FILE", help="video file, .mp4 or .gif (default: DIR/replay.mp4, or .gif without imageio-ffmpeg)")
+    replay.add_argument(
+        "--out",
+        metavar="FILE",
+        help="video file, .mp4 or .gif (default: DIR/replay.mp4, or .gif without imageio-ffmpeg)",
+    )
     replay.add_argument("--fps", type=_positive_float, default=30.0, help="video frames per second (default: 30)")
     replay.add_argument("--size", type=_image, default=(640, 480), metavar="WxH", help="video size (default: 640x480)")
-    replay.add_argument("--camera", choices=("fixed", "orbit"), default="fixed",
-                        help="a fixed viewpoint, or one turn around the object over the video (default: fixed)")
-    replay.add_argument("--speedup", type=_positive_float, default=1.0, metavar="X",
-                        help="play X times faster than the run's real pace (default: 1)")
+    replay.add_argument(
+        "--camera",
+        choices=("fixed", "orbit"),
+        default="fixed",
+        help="a fixed viewpoint, or one turn around the object over the video (default: fixed)",
+    )
+    replay.add_argument(
+        "--speedup",
+        type=_positive_float,
+        default=1.0,
+        metavar="X",
+        help="play X times faster than the run's real pace (default: 1)",
+    )
     replay.add_argument("--quiet", action="store_true", help="no progress bar")
     _debug_option(replay)
     replay.set_defaults(func=cmd_replay)
@@ -439,12 +508,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"osvp-jax {args.command}: interrupted", file=sys.stderr)
         return 130
-    except Exception as err:  # noqa: BLE001 - one line instead of a traceback, unless --debug
+    except Exception as err:  # one line instead of a traceback, unless --debug
         if args.debug:
             raise
         text = " ".join(str(err).split()) or "(no message)"
-        print(f"osvp-jax {args.command}: {type(err).__name__}: {text[:500]} (--debug shows the traceback)",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"osvp-jax {args.command}: {type(err).__name__}: {text[:500]} (--debug shows the traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 

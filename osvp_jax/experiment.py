@@ -22,12 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from osvp_jax import files, metrics, world
+from osvp_jax.campaign import METRIC_KEYS
+from osvp_jax.campaign import VALID_METHODS as METHODS
 from osvp_jax.frames import Frame, Intrinsics
 from osvp_jax.pipeline import PerceptionError, PipelineConfig, PipelineResult, PlanningError, plan_ours, run_pipeline
 from osvp_jax.planner import Prior, ik
 from osvp_jax.planner.viewspace import ViewSpaceConfig, look_at_rotation, robot_collision_free
-
-from osvp_jax.campaign import METRIC_KEYS, VALID_METHODS as METHODS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,8 +74,11 @@ def method_setup(method: str, config: PipelineConfig) -> tuple[Callable, bool, P
     paper_ex = ExecutionConfig.paper(**rest)
     table = {
         "ours": (plan_ours, True, config),
-        "ours-online": (plan_ours, True, dataclasses.replace(config, online_views=config.online_views or
-                                                             OnlineViewsConfig())),
+        "ours-online": (
+            plan_ours,
+            True,
+            dataclasses.replace(config, online_views=config.online_views or OnlineViewsConfig()),
+        ),
         "ours-paper": (plan_ours, True, dataclasses.replace(config, execution=paper_ex)),
         "ours-no-replan": (plan_ours, False, config),
         "dm-osvp": (baselines.plan_dm_osvp, False, dataclasses.replace(config, join="straight", capture="views")),
@@ -102,15 +105,24 @@ def initial_configuration(scene, robot, seed: int, config: TrialConfig, n_draws:
     vs = ViewSpaceConfig()  # the same IK call shape as the planner's candidates: one compilation
     seeds = ik.random_seeds(robot, jax.random.key(seed), vs.n_seeds)
     dtype = robot.lower.dtype
-    res = ik.solve_seeds(robot, jnp.asarray(eye, dtype), jnp.asarray(R, dtype), seeds,
-                         jnp.zeros((n_draws, robot.n_dof), dtype), ik.IKWeights(), vs.ik)  # fmt: skip
+    res = ik.solve_seeds(
+        robot,
+        jnp.asarray(eye, dtype),
+        jnp.asarray(R, dtype),
+        seeds,
+        jnp.zeros((n_draws, robot.n_dof), dtype),
+        ik.IKWeights(),
+        vs.ik,
+    )
     q_all = np.asarray(res.q, np.float64)
     obstacle = Prior.from_mesh(scene.object_mesh_world, n_points=500, seed=seed)
     free = robot_collision_free(robot, q_all, obstacle, vs)
     best, found = ik.pick_best(res, usable=free, q_ref=np.asarray(robot.home))
     if not found.any():
-        raise PlanningError(f"no reachable initial view among {n_draws} random draws around the object at "
-                            f"{np.round(c, 3).tolist()} (is the object within the Panda's reach?)")  # fmt: skip
+        raise PlanningError(
+            f"no reachable initial view among {n_draws} random draws around the object at "
+            f"{np.round(c, 3).tolist()} (is the object within the Panda's reach?)"
+        )
     i = int(np.flatnonzero(found)[0])
     return q_all[i, best[i]]
 
@@ -127,15 +139,22 @@ class SimulatedCamera:
 
     def __call__(self, q, time: float) -> Frame:
         key = int(self._rng.integers(2**31)) if self.config.is_noisy else None
-        frame, mask = world.render_with_mask(self.scene, np.asarray(q, np.float64), self.intrinsics,
-                                             config=self.config, key=key, time=time)  # fmt: skip
+        frame, mask = world.render_with_mask(
+            self.scene, np.asarray(q, np.float64), self.intrinsics, config=self.config, key=key, time=time
+        )
         self.object_pixels.append(int(mask.sum()))
         self.poses.append(np.asarray(frame.T_world_cam))
         return frame
 
 
-def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: SimulatedCamera, config: TrialConfig,
-                    seed: int = 0, robot=None) -> dict:  # fmt: skip
+def compute_metrics(
+    result: PipelineResult,
+    gt: world.GroundTruth,
+    camera: SimulatedCamera,
+    config: TrialConfig,
+    seed: int = 0,
+    robot=None,
+) -> dict:
     """Section V-A against the ground truth: L, MDE, MOE over all executed poses, PDSA over all frames,
     Chamfer (squared [m^2] as in the paper, and mean distance [m]) of the reconstruction, coverage;
     and, given the robot, its clearance from the object over all executed poses (at most
@@ -168,8 +187,9 @@ def compute_metrics(result: PipelineResult, gt: world.GroundTruth, camera: Simul
         "joint_limit_violations": path["joint_limit_violations"],
         "stopped_early": 1.0 if result.execution.stopped else 0.0,
         "coverage_estimate": float(result.diagnostics.get("coverage_estimate", math.nan)),
-        "realtime_factor": realtime_factor(path["path_length_m"], config.pipeline.execution.speed,
-                                           result.timings.get("execution", math.nan)),
+        "realtime_factor": realtime_factor(
+            path["path_length_m"], config.pipeline.execution.speed, result.timings.get("execution", math.nan)
+        ),
     }
 
 
@@ -199,10 +219,14 @@ def path_metrics(q, T_world_cam, robot, gt: world.GroundTruth, d_star: float) ->
         centers = np.asarray(robot.sphere_centers(jnp.asarray(q, robot.lower.dtype)))
         clearance = metrics.clearance(centers, robot.sphere_radii, gt.sdf)
         violations = int((~np.asarray(robot.within_limits(np.asarray(q), 1e-6))).sum())
-    return {"path_length_m": metrics.path_length(p), "mde_m": metrics.mde(p, gt.sdf, d_star),
-            "moe": metrics.moe(T_world_cam, gt.normals), "clearance_m": clearance,
-            "max_abs_e_dist_m": max_abs_e_dist(p, gt.sdf, d_star),
-            "joint_limit_violations": violations}  # fmt: skip
+    return {
+        "path_length_m": metrics.path_length(p),
+        "mde_m": metrics.mde(p, gt.sdf, d_star),
+        "moe": metrics.moe(T_world_cam, gt.normals),
+        "clearance_m": clearance,
+        "max_abs_e_dist_m": max_abs_e_dist(p, gt.sdf, d_star),
+        "joint_limit_violations": violations,
+    }
 
 
 def remeasure_campaign(out_dir, config: TrialConfig = TrialConfig(), progress: bool = True) -> list[dict]:
@@ -246,9 +270,16 @@ def nan_metrics(config: TrialConfig) -> dict:
 
 
 def run_trial(
-    obj, method: str = "ours", seed: int = 0, out_dir=None, config: TrialConfig = TrialConfig(), *,
-    progress: Callable | None = None, plots: bool = True, meshes: bool = True,
-) -> TrialOutcome:  # fmt: skip
+    obj,
+    method: str = "ours",
+    seed: int = 0,
+    out_dir=None,
+    config: TrialConfig = TrialConfig(),
+    *,
+    progress: Callable | None = None,
+    plots: bool = True,
+    meshes: bool = True,
+) -> TrialOutcome:
     """One trial: load the object (a name, a mesh file or a WorldObject), draw the initial view from
     `seed`, run `method`, compute the metrics and, with out_dir, write metrics.json, trajectory.npz,
     object_world.ply, reconstruction.ply and the plots. Expected failures (an object that does not
@@ -268,8 +299,17 @@ def run_trial(
         q_start = initial_configuration(scene, robot, seed, config)
         w, h = config.pipeline.image
         camera = SimulatedCamera(scene, Intrinsics.realsense_d435(w, h), config.camera, seed)
-        result = run_pipeline(camera, robot, q_start, pipeline_config, jax.random.key(seed), method=method,
-                              plan_fn=plan_fn, replan=replan, progress=progress)  # fmt: skip
+        result = run_pipeline(
+            camera,
+            robot,
+            q_start,
+            pipeline_config,
+            jax.random.key(seed),
+            method=method,
+            plan_fn=plan_fn,
+            replan=replan,
+            progress=progress,
+        )
     except (ValueError, PerceptionError, PlanningError) as err:
         reason = f"{type(err).__name__}: {err}"
         if out is not None:
@@ -294,24 +334,43 @@ def _write_json(path: Path, data: dict) -> None:
     files.write_text(path, json.dumps(clean, indent=2) + "\n")
 
 
-def write_outputs(out: Path, result: PipelineResult, m: dict, robot, gt, config: TrialConfig, plots: bool = True,
-                  meshes: bool = True):  # fmt: skip
+def write_outputs(
+    out: Path, result: PipelineResult, m: dict, robot, gt, config: TrialConfig, plots: bool = True, meshes: bool = True
+):
     """metrics.json, trajectory.npz, reconstruction.ply (and the plots) into `out`."""
     ex = result.execution
     T_init = np.asarray(robot.camera_pose(ex.q_initial), np.float64)
     with files.atomic_path(out / "trajectory.npz") as tmp:
         np.savez_compressed(
-            tmp, q=ex.q, T_world_cam=ex.T_world_cam, waypoint_index=ex.waypoint_index, initial_T_world_cam=T_init,
-            initial_q=ex.q_initial, frame_index=ex.frame_index, frame_T_world_cam=ex.frame_T_world_cam,
-            frame_time=ex.frame_time, e_dist_model=ex.e_dist_model, e_orient_model=ex.e_orient_model,
+            tmp,
+            q=ex.q,
+            T_world_cam=ex.T_world_cam,
+            waypoint_index=ex.waypoint_index,
+            initial_T_world_cam=T_init,
+            initial_q=ex.q_initial,
+            frame_index=ex.frame_index,
+            frame_T_world_cam=ex.frame_T_world_cam,
+            frame_time=ex.frame_time,
+            e_dist_model=ex.e_dist_model,
+            e_orient_model=ex.e_orient_model,
             views_T_world_cam=result.plan.T_world_cam,
-        )  # fmt: skip
+        )
     if meshes and result.reconstruction is not None:
         with files.atomic_path(out / "reconstruction.ply") as tmp:
             result.reconstruction.export(tmp)
-    _write_json(out / "metrics.json", {**m, "status": "ok", "reason": "", "method": result.method,
-                                       "stopped": result.execution.stopped, "diagnostics": result.diagnostics,
-                                       "timings_s": result.timings, "messages": list(result.messages)})  # fmt: skip
+    _write_json(
+        out / "metrics.json",
+        {
+            **m,
+            "status": "ok",
+            "reason": "",
+            "method": result.method,
+            "stopped": result.execution.stopped,
+            "diagnostics": result.diagnostics,
+            "timings_s": result.timings,
+            "messages": list(result.messages),
+        },
+    )
     if plots:
         write_plots(out, result, robot, gt, config)
 
@@ -328,16 +387,42 @@ def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfi
     e_exec = metrics.distance_errors(p_exec[:, :3, 3], gt.sdf, d_star)
     o_init = metrics.orientation_errors(p_init, gt.normals)
     o_exec = metrics.orientation_errors(p_exec, gt.normals)
-    arc = lambda T: np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1))])  # noqa: E731
+
+    def arc(T):
+        return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1))])
+
     mesh = gt.mesh
     return [
-        plots.plot_camera_paths(mesh.vertices, mesh.faces, p_init[:, :3, 3], e_init, p_exec[:, :3, 3], e_exec,
-                                out / "camera_paths.png", d_star=d_star, title=result.method),  # fmt: skip
+        plots.plot_camera_paths(
+            mesh.vertices,
+            mesh.faces,
+            p_init[:, :3, 3],
+            e_init,
+            p_exec[:, :3, 3],
+            e_exec,
+            out / "camera_paths.png",
+            d_star=d_star,
+            title=result.method,
+        ),
         plots.plot_error_curves(arc(p_init), e_init, o_init, arc(p_exec), e_exec, o_exec, out / "errors.png"),
     ]
 
 
-__all__ = ["METHODS", "METRIC_KEYS", "SimulatedCamera", "method_setup", "campaign_trial", "TrialConfig", "TrialOutcome",
-           "compute_metrics", "realtime_factor",
-           "path_metrics", "remeasure_campaign",
-           "initial_configuration", "nan_metrics", "run_trial", "write_outputs", "write_plots"]  # fmt: skip
+__all__ = [
+    "METHODS",
+    "METRIC_KEYS",
+    "SimulatedCamera",
+    "method_setup",
+    "campaign_trial",
+    "TrialConfig",
+    "TrialOutcome",
+    "compute_metrics",
+    "realtime_factor",
+    "path_metrics",
+    "remeasure_campaign",
+    "initial_configuration",
+    "nan_metrics",
+    "run_trial",
+    "write_outputs",
+    "write_plots",
+]

@@ -6,7 +6,9 @@ backend, and they run headless (CI, GPU machines).
 
     from osvp_jax import plots
     plots.plot_camera_paths(mesh.vertices, mesh.faces, p_init, e_init, p_exec, e_exec, "paths.png", d_star=0.25)
-    plots.plot_error_curves(plots.arc_length(p_init), e_init, o_init, plots.arc_length(p_exec), e_exec, o_exec, "errors.png")
+    plots.plot_error_curves(
+        plots.arc_length(p_init), e_init, o_init, plots.arc_length(p_exec), e_exec, o_exec, "errors.png"
+    )
 
 Units: positions and distance errors in metres (drawn in mm), orientation errors dimensionless
 (e_orient = 1 - cos, Eq. 5), path length (arc length) in metres.
@@ -226,7 +228,10 @@ def plot_error_curves(
         if len(s) == 0:
             raise ValueError(f"arc_{tag} is empty")
         if (np.diff(s) < 0).any():
-            raise ValueError(f"arc_{tag} must be non-decreasing (an arc length), it decreases at index {int(np.argmax(np.diff(s) < 0)) + 1}")
+            raise ValueError(
+                f"arc_{tag} must be non-decreasing (an arc length), "
+                f"it decreases at index {int(np.argmax(np.diff(s) < 0)) + 1}"
+            )
         ed = _array(ed, f"e_dist_{tag}", (None,), finite=False)
         eo = _array(eo, f"e_orient_{tag}", (None,), finite=False)
         for name, e in ((f"e_dist_{tag}", ed), (f"e_orient_{tag}", eo)):

@@ -116,8 +116,9 @@ def _capsule(scn, a, b, radius: float, rgba) -> None:
     if scn.ngeom >= scn.maxgeom or np.linalg.norm(np.subtract(b, a)) < 1e-9:
         return
     g = scn.geoms[scn.ngeom]
-    mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.eye(3).ravel(),
-                        np.asarray(rgba, np.float32))  # fmt: skip
+    mujoco.mjv_initGeom(
+        g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.eye(3).ravel(), np.asarray(rgba, np.float32)
+    )
     mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, np.asarray(a, float), np.asarray(b, float))
     scn.ngeom += 1
 
@@ -127,8 +128,14 @@ def _sphere(scn, p, radius: float, rgba) -> None:
 
     if scn.ngeom >= scn.maxgeom:
         return
-    mujoco.mjv_initGeom(scn.geoms[scn.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.full(3, radius), np.asarray(p, float),
-                        np.eye(3).ravel(), np.asarray(rgba, np.float32))  # fmt: skip
+    mujoco.mjv_initGeom(
+        scn.geoms[scn.ngeom],
+        mujoco.mjtGeom.mjGEOM_SPHERE,
+        np.full(3, radius),
+        np.asarray(p, float),
+        np.eye(3).ravel(),
+        np.asarray(rgba, np.float32),
+    )
     scn.ngeom += 1
 
 
@@ -206,13 +213,16 @@ def write_video(frames, path: str | os.PathLike, fps: float) -> int:
             try:
                 import imageio_ffmpeg
             except ImportError as err:
-                raise ValueError(f"{path}: MP4 needs imageio-ffmpeg (pip install 'osvp-jax[replay]'); or write a .gif") from err
+                raise ValueError(
+                    f"{path}: MP4 needs imageio-ffmpeg (pip install 'osvp-jax[replay]'); or write a .gif"
+                ) from err
             writer = None
             for frame in frames:
                 if writer is None:
                     h, w = frame.shape[:2]
-                    writer = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
-                                                         macro_block_size=2)  # fmt: skip
+                    writer = imageio_ffmpeg.write_frames(
+                        str(tmp), (w, h), fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2
+                    )
                     with warnings.catch_warnings():  # JAX warns of any fork; ffmpeg's child process execs at once
                         warnings.filterwarnings("ignore", message="os.fork", category=RuntimeWarning)
                         writer.send(None)
@@ -226,7 +236,9 @@ def write_video(frames, path: str | os.PathLike, fps: float) -> int:
             images = [Image.fromarray(frame).quantize(colors=128, method=Image.Quantize.MEDIANCUT) for frame in frames]
             n = len(images)
             if n:
-                images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000.0 / fps, loop=0)
+                images[0].save(
+                    tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000.0 / fps, loop=0
+                )
         if n == 0:
             raise ValueError(f"{path}: no frames to write")
     return n

@@ -54,15 +54,30 @@ def path_errors(run: RunFolder) -> dict | None:
     d_star = float(run.metrics.get("d_star_m") or 0.25)
     out = {}
     for name, T in (("initial", run.T_initial), ("executed", run.T_world_cam)):
-        out[name] = {"arc": arc_length(T[:, :3, 3]), "e_dist": metrics.distance_errors(T[:, :3, 3], gt.sdf, d_star),
-                     "e_orient": metrics.orientation_errors(T, gt.normals)}  # fmt: skip
+        out[name] = {
+            "arc": arc_length(T[:, :3, 3]),
+            "e_dist": metrics.distance_errors(T[:, :3, 3], gt.sdf, d_star),
+            "e_orient": metrics.orientation_errors(T, gt.normals),
+        }
     return out
 
 
 def _mesh_trace(go, mesh, name, color, opacity):
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    return go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2], color=color, opacity=opacity,
-                     name=name, showlegend=True, flatshading=False, hoverinfo="name")  # fmt: skip
+    return go.Mesh3d(
+        x=v[:, 0],
+        y=v[:, 1],
+        z=v[:, 2],
+        i=f[:, 0],
+        j=f[:, 1],
+        k=f[:, 2],
+        color=color,
+        opacity=opacity,
+        name=name,
+        showlegend=True,
+        flatshading=False,
+        hoverinfo="name",
+    )
 
 
 def _path_trace(go, p, err, name, width, dash=None):
@@ -75,8 +90,15 @@ def _path_trace(go, p, err, name, width, dash=None):
         line["color"] = "royalblue"
     if dash:
         line["dash"] = dash
-    return go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="lines", name=name, line=line,
-                        hovertext=None if err is None else [f"|e_dist| {e * 1e3:.1f} mm" for e in err])  # fmt: skip
+    return go.Scatter3d(
+        x=p[:, 0],
+        y=p[:, 1],
+        z=p[:, 2],
+        mode="lines",
+        name=name,
+        line=line,
+        hovertext=None if err is None else [f"|e_dist| {e * 1e3:.1f} mm" for e in err],
+    )
 
 
 def scene_figure(run: RunFolder, errors: dict | None):
@@ -91,29 +113,47 @@ def scene_figure(run: RunFolder, errors: dict | None):
     if run.reconstruction is not None:
         traces.append(_mesh_trace(go, run.reconstruction, "reconstruction", "darkorange", 0.45))
     e = errors or {}
-    traces.append(_path_trace(go, run.T_initial[:, :3, 3], e.get("initial", {}).get("e_dist"), "initial path", 3, "dot"))
+    traces.append(
+        _path_trace(go, run.T_initial[:, :3, 3], e.get("initial", {}).get("e_dist"), "initial path", 3, "dot")
+    )
     traces.append(_path_trace(go, run.T_world_cam[:, :3, 3], e.get("executed", {}).get("e_dist"), "executed path", 6))
     xs, ys, zs = _frusta(run.views_T_world_cam)
-    traces.append(go.Scatter3d(x=xs, y=ys, z=zs, mode="lines", name="planned views", line={"color": "orangered", "width": 3}))
+    traces.append(
+        go.Scatter3d(x=xs, y=ys, z=zs, mode="lines", name="planned views", line={"color": "orangered", "width": 3})
+    )
     robot = kinematics.load_panda()
     picks = np.unique(np.linspace(0, len(run.q) - 1, N_ROBOT_POSES).round().astype(int))
     first_robot = len(traces)
     for n, i in enumerate(picks):
         p = np.asarray(robot.link_poses(run.q[i]))[:, :3, 3]
         p = np.vstack([p, run.T_world_cam[i][:3, 3]])  # the skeleton ends at the camera
-        traces.append(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="lines+markers", name="robot",
-                                   line={"color": "dimgray", "width": 10}, marker={"size": 4, "color": "black"},
-                                   visible=n == 0, showlegend=n == 0))  # fmt: skip
+        traces.append(
+            go.Scatter3d(
+                x=p[:, 0],
+                y=p[:, 1],
+                z=p[:, 2],
+                mode="lines+markers",
+                name="robot",
+                line={"color": "dimgray", "width": 10},
+                marker={"size": 4, "color": "black"},
+                visible=n == 0,
+                showlegend=n == 0,
+            )
+        )
     fig = go.Figure(traces)
     steps = []
     for n, i in enumerate(picks):
         visible = [True] * first_robot + [k == n for k in range(len(picks))]
         steps.append({"method": "restyle", "args": [{"visible": visible}], "label": str(int(i))})
     fig.update_layout(
-        height=700, margin={"l": 0, "r": 0, "t": 30, "b": 0}, legend={"x": 0.01, "y": 0.98},
+        height=700,
+        margin={"l": 0, "r": 0, "t": 30, "b": 0},
+        legend={"x": 0.01, "y": 0.98},
         scene={"aspectmode": "data", "xaxis_title": "x [m]", "yaxis_title": "y [m]", "zaxis_title": "z [m]"},
-        sliders=[{"active": 0, "currentvalue": {"prefix": "robot at executed pose "}, "steps": steps, "pad": {"t": 10}}],
-    )  # fmt: skip
+        sliders=[
+            {"active": 0, "currentvalue": {"prefix": "robot at executed pose "}, "steps": steps, "pad": {"t": 10}}
+        ],
+    )
     return fig
 
 
@@ -122,13 +162,29 @@ def errors_figure(errors: dict):
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
-    fig = make_subplots(rows=2, cols=1, shared_xaxes=False, vertical_spacing=0.12,
-                        subplot_titles=("|e_dist| = |phi(p) - d*| [m]", "e_orient = 1 - z_c . (-n)"))  # fmt: skip
+    fig = make_subplots(
+        rows=2,
+        cols=1,
+        shared_xaxes=False,
+        vertical_spacing=0.12,
+        subplot_titles=("|e_dist| = |phi(p) - d*| [m]", "e_orient = 1 - z_c . (-n)"),
+    )
     for name, color in (("initial", "gray"), ("executed", "royalblue")):
         e = errors[name]
         for row, key in ((1, "e_dist"), (2, "e_orient")):
-            fig.add_trace(go.Scatter(x=e["arc"], y=e[key], mode="lines", name=f"{name} path", line={"color": color},
-                                     showlegend=row == 1, legendgroup=name), row=row, col=1)  # fmt: skip
+            fig.add_trace(
+                go.Scatter(
+                    x=e["arc"],
+                    y=e[key],
+                    mode="lines",
+                    name=f"{name} path",
+                    line={"color": color},
+                    showlegend=row == 1,
+                    legendgroup=name,
+                ),
+                row=row,
+                col=1,
+            )
     fig.update_xaxes(title_text="camera path length [m]")
     fig.update_layout(height=520, margin={"l": 60, "r": 20, "t": 40, "b": 40})
     return fig
@@ -147,7 +203,9 @@ def metrics_table(m: dict) -> str:
         if isinstance(v, (dict, list)):
             continue
         cls = ' class="num"' if isinstance(v, (int, float)) and not isinstance(v, bool) else ""
-        rows.append(f'<tr><th>{html.escape(k)}</th><td{cls} data-key="{html.escape(k)}">{html.escape(_value(v))}</td></tr>')
+        rows.append(
+            f'<tr><th>{html.escape(k)}</th><td{cls} data-key="{html.escape(k)}">{html.escape(_value(v))}</td></tr>'
+        )
     return '<table id="metrics">' + "".join(rows) + "</table>"
 
 
@@ -157,8 +215,15 @@ def _num(m: dict, key: str) -> float:
 
 
 def _page(title: str, body: list[str]) -> str:
-    return ("<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>" + html.escape(title) + "</title><style>"
-            + _STYLE + "</style></head><body>" + "\n".join(body) + "</body></html>\n")  # fmt: skip
+    return (
+        '<!DOCTYPE html><html><head><meta charset="utf-8"><title>'
+        + html.escape(title)
+        + "</title><style>"
+        + _STYLE
+        + "</style></head><body>"
+        + "\n".join(body)
+        + "</body></html>\n"
+    )
 
 
 def run_report(run: RunFolder, out: str | os.PathLike | None = None, plotly_js: str | bool = True) -> Path:
@@ -169,8 +234,10 @@ def run_report(run: RunFolder, out: str | os.PathLike | None = None, plotly_js: 
     m = run.metrics
     title = f"{run.path.resolve().name}: {m.get('method', '')}"
     body = [f"<h1>osvp-jax run {html.escape(title)}</h1>"]
-    summary = (f"{m.get('n_views')} views, path {_num(m, 'path_length_m'):.2f} m, MDE {1e3 * _num(m, 'mde_m'):.1f} mm, "
-               f"MOE {_num(m, 'moe'):.4f}, coverage {_num(m, 'coverage'):.3f}, Chamfer {1e3 * _num(m, 'chamfer_m'):.1f} mm")  # fmt: skip
+    summary = (
+        f"{m.get('n_views')} views, path {_num(m, 'path_length_m'):.2f} m, MDE {1e3 * _num(m, 'mde_m'):.1f} mm, "
+        f"MOE {_num(m, 'moe'):.4f}, coverage {_num(m, 'coverage'):.3f}, Chamfer {1e3 * _num(m, 'chamfer_m'):.1f} mm"
+    )
     body.append(f"<p>{html.escape(summary)}</p>")
     body.append(scene_figure(run, errors).to_html(full_html=False, include_plotlyjs=plotly_js, div_id="scene"))
     if errors is not None:
@@ -179,7 +246,10 @@ def run_report(run: RunFolder, out: str | os.PathLike | None = None, plotly_js: 
     body += ["<h2>Metrics</h2>", metrics_table(m)]
     messages = m.get("messages") or []
     if messages:
-        body += ["<h2>Messages</h2>", '<ul class="messages">' + "".join(f"<li>{html.escape(s)}</li>" for s in messages) + "</ul>"]
+        body += [
+            "<h2>Messages</h2>",
+            '<ul class="messages">' + "".join(f"<li>{html.escape(s)}</li>" for s in messages) + "</ul>",
+        ]
     files.write_text(out, _page(title, body))
     return out
 
@@ -192,9 +262,13 @@ def markdown_tables(text: str) -> str:
         if table:
             cells = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table]
             head, rows = cells[0], [r for r in cells[1:] if not all(set(c) <= set("-: ") for c in r)]
-            out.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>"
-                       + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-                       + "</table>")  # fmt: skip
+            out.append(
+                "<table><tr>"
+                + "".join(f"<th>{html.escape(c)}</th>" for c in head)
+                + "</tr>"
+                + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+                + "</table>"
+            )
             table.clear()
 
     for line in text.splitlines():
@@ -233,17 +307,24 @@ def campaign_report(campaign_dir: str | os.PathLike, progress: bool = True) -> P
             continue
         if r["object"] not in meshes:
             meshes[r["object"]] = _object_mesh(r["object"])
-        page = run_report(read_run(tdir, object_mesh=meshes[r["object"]]), plotly_js=os.path.relpath(root / "plotly.min.js", tdir))
+        page = run_report(
+            read_run(tdir, object_mesh=meshes[r["object"]]), plotly_js=os.path.relpath(root / "plotly.min.js", tdir)
+        )
         links.append((r, page.relative_to(root)))
     table = (root / "table.md").read_text() if (root / "table.md").is_file() else ""
     items = "".join(
         f"<tr><td>{html.escape(r['object'])}</td><td>{html.escape(r['method'])}</td><td>{r['seed']}</td>"
-        f"<td>{html.escape(r['status'])}</td><td>" + (f'<a href="{page.as_posix()}">page</a>' if page else html.escape(r["reason"]))
+        f"<td>{html.escape(r['status'])}</td><td>"
+        + (f'<a href="{page.as_posix()}">page</a>' if page else html.escape(r["reason"]))
         + "</td></tr>"
         for r, page in links
-    )  # fmt: skip
-    body = [f"<h1>osvp-jax campaign {html.escape(root.resolve().name)}</h1>", markdown_tables(table), "<h2>Trials</h2>",
-            "<table><tr><th>object</th><th>method</th><th>seed</th><th>status</th><th>trial</th></tr>" + items + "</table>"]  # fmt: skip
+    )
+    body = [
+        f"<h1>osvp-jax campaign {html.escape(root.resolve().name)}</h1>",
+        markdown_tables(table),
+        "<h2>Trials</h2>",
+        "<table><tr><th>object</th><th>method</th><th>seed</th><th>status</th><th>trial</th></tr>" + items + "</table>",
+    ]
     out = root / "report.html"
     files.write_text(out, _page(f"campaign {root.name}", body))
     return out

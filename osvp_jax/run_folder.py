@@ -95,12 +95,18 @@ def read_run(path, object_mesh: trimesh.Trimesh | None = None) -> RunFolder:
     if missing:
         raise ValueError(f"{path / 'trajectory.npz'}: lacks {', '.join(missing)}")
     return RunFolder(
-        path=path, metrics=metrics, q=data["q"], T_world_cam=data["T_world_cam"], q_initial=data["initial_q"],
-        T_initial=data["initial_T_world_cam"], frame_index=data["frame_index"].astype(int),
-        frame_time=data["frame_time"], views_T_world_cam=data["views_T_world_cam"],
+        path=path,
+        metrics=metrics,
+        q=data["q"],
+        T_world_cam=data["T_world_cam"],
+        q_initial=data["initial_q"],
+        T_initial=data["initial_T_world_cam"],
+        frame_index=data["frame_index"].astype(int),
+        frame_time=data["frame_time"],
+        views_T_world_cam=data["views_T_world_cam"],
         object_mesh=_mesh(path / "object_world.ply") if object_mesh is None else object_mesh,
         reconstruction=_mesh(path / "reconstruction.ply"),
-    )  # fmt: skip
+    )
 
 
 def _mesh(path: Path) -> trimesh.Trimesh | None:
@@ -108,6 +114,6 @@ def _mesh(path: Path) -> trimesh.Trimesh | None:
         return None
     try:
         mesh = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as err:  # noqa: BLE001 - trimesh raises many types for unreadable files
+    except Exception as err:  # trimesh raises many types for unreadable files
         raise ValueError(f"{path}: not a readable mesh ({type(err).__name__}: {err})") from err
     return mesh if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) else None

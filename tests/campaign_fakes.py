@@ -22,7 +22,15 @@ def metrics_for(obj: str, method: str, seed: int) -> dict:
 
 
 def fake_trial(
-    obj: str, method: str, seed: int, trial_dir: Path, *, fixed: bool = False, stop_at=None, crash_at=None, sleep_s: float = 0.0
+    obj: str,
+    method: str,
+    seed: int,
+    trial_dir: Path,
+    *,
+    fixed: bool = False,
+    stop_at=None,
+    crash_at=None,
+    sleep_s: float = 0.0,
 ) -> dict:
     """ok for most trials; (seed 1, ma-scvp) reports a failure; (object "b", seed 2, dm-osvp) raises
     unless `fixed`; KeyboardInterrupt at the trial `stop_at`; the process exits at `crash_at`."""
@@ -32,9 +40,16 @@ def fake_trial(
         raise KeyboardInterrupt
     if crash_at is not None and key == tuple(crash_at):
         os._exit(3)
-    env = {k: os.environ.get(k) for k in (
-        "OSVP_CAMPAIGN_WORKER", "CUDA_VISIBLE_DEVICES", "JAX_COMPILATION_CACHE_DIR",
-        "XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_MEM_FRACTION")}
+    env = {
+        k: os.environ.get(k)
+        for k in (
+            "OSVP_CAMPAIGN_WORKER",
+            "CUDA_VISIBLE_DEVICES",
+            "JAX_COMPILATION_CACHE_DIR",
+            "XLA_PYTHON_CLIENT_PREALLOCATE",
+            "XLA_PYTHON_CLIENT_MEM_FRACTION",
+        )
+    }
     env["pid"] = os.getpid()
     (trial_dir / "env.json").write_text(json.dumps(env))
     if seed == 1 and method == "ma-scvp":

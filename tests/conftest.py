@@ -44,8 +44,22 @@ def cli_run(out: Path, cache: Path, *extra: str) -> subprocess.CompletedProcess:
     """`osvp-jax run` on the analytic sphere at 64x48 into `out`, in a new process, with the
     compilation cache `cache` (fails the test if the run does)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
-    cmd = [sys.executable, "-m", "osvp_jax.cli", "run", "--object", "sphere", "--image", "64x48", "--out", str(out),
-           "--quiet", "--compile-cache", str(cache), *extra]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "osvp_jax.cli",
+        "run",
+        "--object",
+        "sphere",
+        "--image",
+        "64x48",
+        "--out",
+        str(out),
+        "--quiet",
+        "--compile-cache",
+        str(cache),
+        *extra,
+    ]
     run = subprocess.run(cmd, cwd=out.parent, env=env, capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     return run

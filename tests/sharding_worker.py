@@ -23,9 +23,12 @@ RADIUS = 0.1
 # Cheap to compile, and with the bounded collision queries (lax.top_k), the op that jit's sharding
 # propagation would gather across devices.
 CONFIG = replan.ReplanConfig(
-    window=8, stride=4, iters_per_window=3, nullspace=False,
+    window=8,
+    stride=4,
+    iters_per_window=3,
+    nullspace=False,
     energy=replan.EnergyConfig(terms=("dist", "orient", "collision"), sphere_queries=8, normal_gradient=False),
-)  # fmt: skip
+)
 
 
 def paths(robot, batch: int, n_waypoints: int = 14, seed: int = 1) -> np.ndarray:

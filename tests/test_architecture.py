@@ -9,14 +9,37 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # stage -> rank: a module may import modules of its own rank or lower (ARCHITECTURE.md's table)
 RANK = {
-    "kinematics": 0, "osvp_jax.frames": 0, "osvp_jax.losses": 0, "osvp_jax.files": 0, "osvp_jax.plots": 0,
-    "osvp_jax.compile_cache": 0, "osvp_jax.world": 1, "osvp_jax.sdf": 2, "osvp_jax.planner": 3, "osvp_jax.path": 4,
-    "osvp_jax.replan": 5, "osvp_jax.pipeline": 6, "osvp_jax.run_folder": 7, "osvp_jax.metrics": 7,
-    "osvp_jax.baselines": 8, "osvp_jax.campaign": 9, "osvp_jax.experiment": 10, "osvp_jax.report": 11,
-    "osvp_jax.replay": 11, "osvp_jax.cli": 12, "osvp_jax": 12,
-}  # fmt: skip
-PLANNING = ("osvp_jax.sdf", "osvp_jax.planner", "osvp_jax.path", "osvp_jax.replan", "osvp_jax.pipeline",
-            "osvp_jax.losses", "osvp_jax.baselines")  # fmt: skip
+    "kinematics": 0,
+    "osvp_jax.frames": 0,
+    "osvp_jax.losses": 0,
+    "osvp_jax.files": 0,
+    "osvp_jax.plots": 0,
+    "osvp_jax.compile_cache": 0,
+    "osvp_jax.world": 1,
+    "osvp_jax.sdf": 2,
+    "osvp_jax.planner": 3,
+    "osvp_jax.path": 4,
+    "osvp_jax.replan": 5,
+    "osvp_jax.pipeline": 6,
+    "osvp_jax.run_folder": 7,
+    "osvp_jax.metrics": 7,
+    "osvp_jax.baselines": 8,
+    "osvp_jax.campaign": 9,
+    "osvp_jax.experiment": 10,
+    "osvp_jax.report": 11,
+    "osvp_jax.replay": 11,
+    "osvp_jax.cli": 12,
+    "osvp_jax": 12,
+}
+PLANNING = (
+    "osvp_jax.sdf",
+    "osvp_jax.planner",
+    "osvp_jax.path",
+    "osvp_jax.replan",
+    "osvp_jax.pipeline",
+    "osvp_jax.losses",
+    "osvp_jax.baselines",
+)
 
 
 def _stage(module: str) -> str:
@@ -67,8 +90,11 @@ def test_imports_follow_the_stages(name, path):
     if own == "kinematics":
         assert not [m for m in ours if m.startswith("osvp_jax")], f"{name} imports osvp_jax"
     if own in PLANNING:  # no simulator, no ground truth
-        bad = [m for m in _imports(path) if m.split(".")[0] == "mujoco" or _stage_or_none(m) in
-               ("osvp_jax.world", "osvp_jax.metrics")]  # fmt: skip
+        bad = [
+            m
+            for m in _imports(path)
+            if m.split(".")[0] == "mujoco" or _stage_or_none(m) in ("osvp_jax.world", "osvp_jax.metrics")
+        ]
         assert not bad, f"{name} (a planning stage) imports {bad}"
     if own == "osvp_jax.replan":  # the SDF comes in as a function
         assert not [m for m in ours if _stage(m) in ("osvp_jax.sdf", "osvp_jax.pipeline")], name

@@ -120,27 +120,57 @@ def test_a_campaign_recorded_before_a_metric_resumes_with_nan_there(reference, t
 
 
 def test_the_table_counts_trials_in_contact():
-    rows = [{"object": "a", "method": "ours", "seed": s, "status": "ok", "reason": "", **metrics_for("a", "ours", s),
-             "clearance_m": c} for s, c in enumerate([-0.004, 0.02, math.nan, -0.0])]  # fmt: skip
+    rows = [
+        {
+            "object": "a",
+            "method": "ours",
+            "seed": s,
+            "status": "ok",
+            "reason": "",
+            **metrics_for("a", "ours", s),
+            "clearance_m": c,
+        }
+        for s, c in enumerate([-0.004, 0.02, math.nan, -0.0])
+    ]
     rows.append({**rows[0], "seed": 9, "status": "failed", "clearance_m": -1.0})
     table = format_table(rows)
     assert _cell(table, "All objects", "Ours", 1) == "4 / 1"
     body = table.split("## All objects\n")[1].splitlines()
-    h = next(i for i, l in enumerate(body) if "in contact" in l)  # the further metrics' table
-    cells = lambda line: [c.strip() for c in line.strip("|").split("|")]  # noqa: E731
-    ours = cells(next(l for l in body[h:] if l.startswith("| Ours |")))
+    h = next(i for i, line in enumerate(body) if "in contact" in line)  # the further metrics' table
+
+    def cells(line):
+        return [c.strip() for c in line.strip("|").split("|")]
+
+    ours = cells(next(line for line in body[h:] if line.startswith("| Ours |")))
     assert ours[cells(body[h]).index("in contact")] == "1"  # -0.004; 0 is touching, not in it; NaN unknown
     assert json.loads(json.dumps(campaign.summarize(rows)))["overall"]["ours"]["n_contact"] == 1
 
 
 def test_the_reliability_section_counts_failures_contacts_violations_and_rejected_chunks():
     def row(seed, status="ok", reason="", **kw):
-        return {"object": "a", "method": "ours", "seed": seed, "status": status, "reason": reason,
-                **metrics_for("a", "ours", seed), "clearance_m": 0.1, "joint_limit_violations": 0.0,
-                "n_chunks_rejected": 0.0, "stopped_early": 0.0, **kw}  # fmt: skip
-    rows = [row(0, clearance_m=-0.01, n_chunks_rejected=2.0), row(1, joint_limit_violations=3.0),
-            row(2, n_chunks_rejected=1.0, stopped_early=1.0), row(3, n_chunks_rejected=math.nan),
-            row(4, "failed", "no IK | solution"), row(5, "failed", "no IK | solution"), row(6, "failed", "boom")]  # fmt: skip
+        return {
+            "object": "a",
+            "method": "ours",
+            "seed": seed,
+            "status": status,
+            "reason": reason,
+            **metrics_for("a", "ours", seed),
+            "clearance_m": 0.1,
+            "joint_limit_violations": 0.0,
+            "n_chunks_rejected": 0.0,
+            "stopped_early": 0.0,
+            **kw,
+        }
+
+    rows = [
+        row(0, clearance_m=-0.01, n_chunks_rejected=2.0),
+        row(1, joint_limit_violations=3.0),
+        row(2, n_chunks_rejected=1.0, stopped_early=1.0),
+        row(3, n_chunks_rejected=math.nan),
+        row(4, "failed", "no IK | solution"),
+        row(5, "failed", "no IK | solution"),
+        row(6, "failed", "boom"),
+    ]
     rows.append({**row(7), "method": "dm-osvp"})
     section = format_table(rows).split("## Reliability (all objects)\n")[1].split("\n## ")[0]
     assert "| Ours | 7 | 3: 2 × no IK / solution; 1 × boom | 1 | 1 | 2 (3) | 1 |" in section
@@ -149,7 +179,7 @@ def test_the_reliability_section_counts_failures_contacts_violations_and_rejecte
 
 def _cell(table: str, section: str, method: str, column: int) -> str:
     body = table.split(f"## {section}\n")[1]
-    line = next(l for l in body.splitlines() if l.startswith(f"| {method} |"))
+    line = next(ln for ln in body.splitlines() if ln.startswith(f"| {method} |"))
     return [c.strip() for c in line.strip("|").split("|")][column]
 
 
@@ -206,7 +236,9 @@ def test_clear_errors(tmp_path):
     result = run_campaign(["a"], ["ours"], 1, tmp_path / "bad", _no_metrics, progress=False)
     assert result.rows[0]["status"] == "failed" and "without the metrics" in result.rows[0]["reason"]
     # explicit seeds (NumPy integers too) name the trials; odd object names get safe folders
-    result = run_campaign(["a/b c.obj"], ["ours"], 2, tmp_path / "seeds", fake_trial, seeds=np.array([7, 3]), progress=False)
+    result = run_campaign(
+        ["a/b c.obj"], ["ours"], 2, tmp_path / "seeds", fake_trial, seeds=np.array([7, 3]), progress=False
+    )
     assert [r["seed"] for r in result.rows] == [7, 3] and result.n_ok == 2
     tdir = campaign.trial_dir_for(tmp_path / "seeds", "a/b c.obj", "ours", 7)
     assert tdir.parent.parent.name.startswith("b_c.obj-") and (tdir / "env.json").is_file()

@@ -68,8 +68,10 @@ def test_run_and_bench_help_and_bad_arguments(capsys, tmp_path):
     assert e.value.code == 2 and "too small" in capsys.readouterr().err
     assert cli.main(["run", "--mesh", str(tmp_path / "missing.stl"), "--quiet"]) == 2
     assert "no such file" in capsys.readouterr().err
-    assert cli.main(["bench", "--objects", "sphere", "--methods", "ours,nbv", "--out", str(tmp_path / "b"),
-                     "--quiet"]) == 2  # fmt: skip
+    assert (
+        cli.main(["bench", "--objects", "sphere", "--methods", "ours,nbv", "--out", str(tmp_path / "b"), "--quiet"])
+        == 2
+    )
     assert "nbv" in capsys.readouterr().err
 
 
@@ -94,10 +96,16 @@ def test_bad_input_through_the_command_line_is_one_line_never_a_traceback(tmp_pa
         ("bench", "--objects", "sphere", "--out", str(blocker / "sub")): "--out",
     }
     code = "import sys; from osvp_jax.cli import main; sys.exit(main(sys.argv[1:]))"
-    procs = {args: subprocess.Popen([sys.executable, "-c", code, *args, "--quiet"] if args[0] == "run" else
-                                    [sys.executable, "-c", code, *args], cwd=tmp_path, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True)  # fmt: skip
-             for args in cases}
+    procs = {
+        args: subprocess.Popen(
+            [sys.executable, "-c", code, *args, "--quiet"] if args[0] == "run" else [sys.executable, "-c", code, *args],
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for args in cases
+    }
     for args, proc in procs.items():
         _, err = proc.communicate(timeout=300)
         assert proc.returncode != 0, args

@@ -25,7 +25,6 @@ from osvp_jax.planner import (
     greedy_cover,
     held_karp,
     heuristic_path,
-    ik,
     plan_views,
     set_cover,
     sphere_avoiding_distances,
@@ -42,7 +41,7 @@ SMALL = PlannerConfig(
 # --- losses (Eq. 13 and RelaxedIK's swamp) -------------------------------------------------------
 def test_groove_and_swamp_values():
     x = jnp.array([0.0, 0.1, -0.3])
-    expect = -np.exp(-np.asarray(x) ** 2 / (2 * 0.01)) + 10 * np.asarray(x) ** 2
+    expect = -np.exp(-(np.asarray(x) ** 2) / (2 * 0.01)) + 10 * np.asarray(x) ** 2
     np.testing.assert_allclose(losses.groove(x), expect, rtol=1e-6)
     lo, hi = -2.0, 1.0
     # flat -1 at the centre, 95% of the wall (f1 + f2 = 20) at the bounds: 20 * 0.95 - 1 = 18
@@ -386,9 +385,12 @@ def test_joint_aware_path_equals_brute_force(seed):
     def total(o, s):
         return sum(D[o[k], o[k + 1]] + w * np.linalg.norm(Q[o[k], s[k]] - Q[o[k + 1], s[k + 1]]) for k in range(n - 1))
 
-    brute = min(total((0,) + p, (0,) + s) for p in itertools.permutations(range(1, n))
-                for s in itertools.product(range(S), repeat=n - 1)
-                if all(valid[v, j] for v, j in zip(p, s)))  # fmt: skip
+    brute = min(
+        total((0,) + p, (0,) + s)
+        for p in itertools.permutations(range(1, n))
+        for s in itertools.product(range(S), repeat=n - 1)
+        if all(valid[v, j] for v, j in zip(p, s))
+    )
     assert exact and cost == pytest.approx(brute, rel=1e-12)
     assert order[0] == 0 and sol[0] == 0 and sorted(order.tolist()) == list(range(n))
     assert all(valid[order, sol]) and total(order, sol) == pytest.approx(cost, rel=1e-12)
@@ -408,7 +410,10 @@ def test_free_roll_path_ik_avoids_the_reconfigurations_of_a_recorded_segment(rob
     path = densify(case["T_views"], case["center"], InterpolationConfig(spacing=0.01))
     q0 = case["q_start"]
     fixed = JointPathConfig(ik=IKConfig(n_iters=20), retry_ik=IKConfig(n_iters=40))
-    jumps = lambda jp: count_jumps(np.concatenate([q0[None], jp.q]), 0.1)  # noqa: E731
+
+    def jumps(jp):
+        return count_jumps(np.concatenate([q0[None], jp.q]), 0.1)
+
     before, after = solve_joint_path(robot, path, q0, fixed), solve_joint_path(robot, path, q0)
     assert jumps(before) >= 2 and jumps(after) == 0 and after.ok  # 3 here; the count by XLA's CPU code
     T = np.asarray(robot.camera_pose(after.q), np.float64)  # the poses are met: position and optical axis
@@ -421,7 +426,7 @@ def test_straight_segments_go_around_the_sphere_as_the_baselines_edge_cost():
     sphere_avoiding_distances (straight where the segment misses the sphere, tangent + arc + tangent
     where it would cut it), it never enters the sphere, and the camera looks at the centre."""
     from osvp_jax.path import straight_segments
-    from osvp_jax.planner.viewspace import SOURCE_SURFACE, look_at_rotation
+    from osvp_jax.planner.viewspace import look_at_rotation
 
     c, rho = np.array([0.55, 0.0, 0.1]), 0.12
     P = c + np.array([[0.3, 0.0, 0.0], [-0.3, 0.05, 0.1], [-0.1, 0.35, 0.2]])  # opposite sides, then a miss

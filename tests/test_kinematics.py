@@ -162,7 +162,9 @@ def test_jacobians_match_finite_differences(robot, x64):
         R = np.asarray(fk.camera_transform(r64, q)[0])
         fd_w = []
         for e in eye:
-            dR = (np.asarray(fk.camera_transform(r64, q + e)[0]) - np.asarray(fk.camera_transform(r64, q - e)[0])) / (2 * h)
+            dR = (np.asarray(fk.camera_transform(r64, q + e)[0]) - np.asarray(fk.camera_transform(r64, q - e)[0])) / (
+                2 * h
+            )
             W = dR @ R.T
             fd_w.append([W[2, 1], W[0, 2], W[1, 0]])
         fd_J = np.concatenate([fd_p, np.array(fd_w).T], 0)

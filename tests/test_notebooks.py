@@ -29,8 +29,9 @@ def execute(name: str) -> float:
 
     nb = nbformat.read(NOTEBOOK_DIR / name, as_version=4)
     env = {**os.environ, "OSVP_NOTEBOOK_QUICK": "1", "MPLBACKEND": "Agg"}
-    client = NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
-                            resources={"metadata": {"path": str(NOTEBOOK_DIR)}})  # fmt: skip
+    client = NotebookClient(
+        nb, timeout=CELL_TIMEOUT, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOK_DIR)}}
+    )
     t0 = time.perf_counter()
     client.execute(env=env)
     return time.perf_counter() - t0
@@ -40,8 +41,11 @@ def execute(name: str) -> float:
 def runs(request):
     """The selected notebooks started at once, WORKERS at a time: {name: future of its wall time}."""
     pytest.importorskip("nbclient", reason="the notebook tests need the test extra: pip install '.[test]'")
-    selected = [item.callspec.params["name"] for item in request.session.items
-                if getattr(item, "originalname", None) == "test_notebook_runs" and item.module.__name__ == __name__]
+    selected = [
+        item.callspec.params["name"]
+        for item in request.session.items
+        if getattr(item, "originalname", None) == "test_notebook_runs" and item.module.__name__ == __name__
+    ]
     selected.sort(key=lambda name: SLOWEST_FIRST.index(name) if name in SLOWEST_FIRST else len(SLOWEST_FIRST))
     pool = concurrent.futures.ThreadPoolExecutor(WORKERS)
     futures = {name: pool.submit(execute, name) for name in selected}
@@ -50,8 +54,13 @@ def runs(request):
 
 
 def test_there_are_notebooks():
-    assert {"batch_optimize.ipynb", "gradient_checks.ipynb", "inspect_object.ipynb", "kinematics_tour.ipynb",
-            "window_latency.ipynb"} <= set(NOTEBOOKS)  # fmt: skip
+    assert {
+        "batch_optimize.ipynb",
+        "gradient_checks.ipynb",
+        "inspect_object.ipynb",
+        "kinematics_tour.ipynb",
+        "window_latency.ipynb",
+    } <= set(NOTEBOOKS)
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -66,7 +75,12 @@ def test_notebook_is_committed_without_outputs(name):
     import json
 
     nb = json.loads((NOTEBOOK_DIR / name).read_text())
-    dirty = [i for i, cell in enumerate(nb["cells"]) if cell["cell_type"] == "code"
-             and (cell.get("outputs") or cell.get("execution_count") is not None)]  # fmt: skip
-    assert not dirty, (f"{name}: code cells {dirty} have outputs or execution counts; clear them before "
-                       f"committing (jupyter nbconvert --clear-output --inplace notebooks/{name})")
+    dirty = [
+        i
+        for i, cell in enumerate(nb["cells"])
+        if cell["cell_type"] == "code" and (cell.get("outputs") or cell.get("execution_count") is not None)
+    ]
+    assert not dirty, (
+        f"{name}: code cells {dirty} have outputs or execution counts; clear them before "
+        f"committing (jupyter nbconvert --clear-output --inplace notebooks/{name})"
+    )

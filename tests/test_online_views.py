@@ -82,11 +82,19 @@ def _execution(n_waypoints: int, n_poses: int, n_frames: int, t0: float) -> Exec
     q = np.random.default_rng(n_poses).normal(size=(n_poses, 7))
     T = np.repeat(np.eye(4)[None], n_poses, axis=0)
     return Execution(
-        q=q, T_world_cam=T, waypoint_index=np.minimum(np.arange(n_poses), n_waypoints - 1), q_initial=q[:n_waypoints],
-        frame_index=np.arange(n_frames), frame_T_world_cam=T[:n_frames], frame_time=t0 + np.arange(n_frames),
-        e_dist_model=np.zeros(n_waypoints), e_orient_model=np.zeros(n_waypoints), timings={"replan": 1.0},
-        messages=("a",), n_chunks_rejected=1,
-    )  # fmt: skip
+        q=q,
+        T_world_cam=T,
+        waypoint_index=np.minimum(np.arange(n_poses), n_waypoints - 1),
+        q_initial=q[:n_waypoints],
+        frame_index=np.arange(n_frames),
+        frame_T_world_cam=T[:n_frames],
+        frame_time=t0 + np.arange(n_frames),
+        e_dist_model=np.zeros(n_waypoints),
+        e_orient_model=np.zeros(n_waypoints),
+        timings={"replan": 1.0},
+        messages=("a",),
+        n_chunks_rejected=1,
+    )
 
 
 def test_concatenate_joins_two_executions_at_the_shared_pose():
@@ -133,8 +141,9 @@ def test_footprint_of_a_cylinder_on_the_table_is_its_unseen_bottom():
     coverage is 1; nothing is left to plan views for."""
     a, h = CYLINDER
     pts, nrm, seen = _cylinder()
-    est = surface_estimate((pts[seen], nrm[seen]), (np.zeros((0, 3)), np.zeros((0, 3))), None, [],
-                           OnlineViewsConfig(), table_height=0.0)  # fmt: skip
+    est = surface_estimate(
+        (pts[seen], nrm[seen]), (np.zeros((0, 3)), np.zeros((0, 3))), None, [], OnlineViewsConfig(), table_height=0.0
+    )
     wall, disk = 2 * np.pi * a * h, np.pi * a * a
     rim = disk - np.pi * (a - OnlineViewsConfig().observed_radius) ** 2  # within observed_radius of the wall
     assert est.coverage == pytest.approx((wall + disk + rim) / (wall + 2 * disk), abs=0.02)
@@ -153,7 +162,10 @@ def test_prior_points_inside_the_map_are_not_surface(sphere):
     inner = 0.5 * pts[up]  # a phantom surface inside the observed half
     without = surface_estimate((pts[up], nrm[up]), (inner, nrm[up]), None, [], cfg, table_height=-1.0)
     assert without.coverage < 0.9  # the phantom is 1/4 of the observed area
-    phi = lambda p: np.linalg.norm(p, axis=1) - R  # noqa: E731
+
+    def phi(p):
+        return np.linalg.norm(p, axis=1) - R
+
     est = surface_estimate((pts[up], nrm[up]), (inner, nrm[up]), None, [], cfg, table_height=-1.0, map_phi=phi)
     assert est.coverage == pytest.approx(1.0)
 
@@ -166,6 +178,12 @@ def test_no_footprint_where_a_frame_saw_the_table():
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # camera +z along world -z: it looks down
     T[:3, 3] = [0.5, 0.0, 0.5]
     table_seen = Frame(depth=np.full((48, 64), 0.5, np.float32), intrinsics=K, T_world_cam=T)
-    est = surface_estimate((pts[seen], nrm[seen]), (np.zeros((0, 3)), np.zeros((0, 3))), None, [table_seen],
-                           OnlineViewsConfig(), table_height=0.0)  # fmt: skip
+    est = surface_estimate(
+        (pts[seen], nrm[seen]),
+        (np.zeros((0, 3)), np.zeros((0, 3))),
+        None,
+        [table_seen],
+        OnlineViewsConfig(),
+        table_height=0.0,
+    )
     assert not est.on_table.any() and est.coverage == pytest.approx(1.0)

@@ -10,7 +10,6 @@ import pytest
 from osvp_jax import cli, experiment, metrics, world
 
 
-
 @pytest.fixture(scope="module")
 def sphere_runs(tmp_path_factory):
     """ours through the CLI (64x48 frames) and dm-osvp through run_trial, both on the sphere, seed 0."""
@@ -24,8 +23,14 @@ def sphere_runs(tmp_path_factory):
 def test_run_writes_every_output(sphere_runs):
     rc, out, _ = sphere_runs
     assert rc == 0
-    for name in ("metrics.json", "trajectory.npz", "object_world.ply", "reconstruction.ply", "camera_paths.png",
-                 "errors.png"):  # fmt: skip
+    for name in (
+        "metrics.json",
+        "trajectory.npz",
+        "object_world.ply",
+        "reconstruction.ply",
+        "camera_paths.png",
+        "errors.png",
+    ):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     m = json.loads((out / "metrics.json").read_text())
     assert set(experiment.METRIC_KEYS) <= set(m) and m["status"] == "ok"

@@ -10,8 +10,16 @@ import pytest
 
 from osvp_jax import world
 from osvp_jax.frames import Frame, Intrinsics
-from osvp_jax.pipeline import PerceptionConfig, PerceptionError, current_surface, object_points, surface_box, surface_sdf
-from osvp_jax.pipeline import object_region, padded_length
+from osvp_jax.pipeline import (
+    PerceptionConfig,
+    PerceptionError,
+    current_surface,
+    object_points,
+    object_region,
+    padded_length,
+    surface_box,
+    surface_sdf,
+)
 from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints, largest_cluster
 from osvp_jax.replan import analytic_sdf
 
@@ -110,7 +118,10 @@ def test_surface_sdf_matches_the_direct_formula_and_float64_distances(x64):
     nrm = np.concatenate([nrm, np.tile([0.0, 0.0, 1.0], (100, 1))])
     dirs = _sphere_points(np.zeros(3), 1.0, 40, seed=3)[0]
     x = np.concatenate([center + r * dirs for r in (0.31, 0.07, 0.03)])  # outside, near, inside
-    ref = lambda x: _naive_surface_phi(jnp.asarray(pts), jnp.asarray(nrm), 0.004, x)  # noqa: E731
+
+    def ref(x):
+        return _naive_surface_phi(jnp.asarray(pts), jnp.asarray(nrm), 0.004, x)
+
     phi32 = surface_sdf(pts, nrm, tau=0.004)  # float32 arrays, evaluated in float64 here
     phi64 = jax.tree_util.Partial(phi32.func, *(jnp.asarray(a, jnp.float64) for a in phi32.args))
     np.testing.assert_allclose(phi64(jnp.asarray(x)), ref(jnp.asarray(x)), atol=1e-6)
@@ -136,9 +147,16 @@ def test_surface_sdf_is_negative_only_inside_the_points_box_and_not_deeper_than_
     np.testing.assert_allclose(box[0], [0.44, -0.01, 0.04], atol=1e-9)  # the padding far away is ignored
     np.testing.assert_allclose(box[1], [0.56, 0.01, 0.16], atol=1e-9)
     np.testing.assert_allclose(surface_sdf(leaf, leaf_n, box=box)(behind), 0.2, atol=1e-6)
-    cube = np.concatenate([np.roll(np.stack([np.repeat(g, 41), np.tile(g, 41), np.full(41 * 41, s * 0.05)], 1), k, 1)
-                           for k in range(3) for s in (-1.0, 1.0)])  # fmt: skip
-    cube_n = np.concatenate([np.roll(np.tile([0.0, 0.0, s], (41 * 41, 1)), k, 1) for k in range(3) for s in (-1.0, 1.0)])
+    cube = np.concatenate(
+        [
+            np.roll(np.stack([np.repeat(g, 41), np.tile(g, 41), np.full(41 * 41, s * 0.05)], 1), k, 1)
+            for k in range(3)
+            for s in (-1.0, 1.0)
+        ]
+    )
+    cube_n = np.concatenate(
+        [np.roll(np.tile([0.0, 0.0, s], (41 * 41, 1)), k, 1) for k in range(3) for s in (-1.0, 1.0)]
+    )
     phi = surface_sdf(cube, cube_n, box=surface_box(cube, -np.ones(3), np.ones(3), margin=0.0))
     np.testing.assert_allclose(phi(jnp.zeros((1, 3))), -0.05, atol=1e-6)
     tight = surface_sdf(cube, cube_n, box=(-np.full(3, 0.05), np.array([0.05, 0.05, 0.02])))  # deepest: 3.5 cm
@@ -208,14 +226,16 @@ def test_free_space_carving_drops_only_points_the_rays_passed():
     depth[:, :32] = 0.0
     frame = Frame(depth=depth, intrinsics=k, T_world_cam=T)
     x_right = 0.05  # image right half (u > cx): x_cam > 0, i.e. world x > 0
-    pts = np.array([
-        [x_right, 0.0, 0.5],  # 0.5 m in front of the wall: carved
-        [x_right, 0.0, 0.01],  # 0.99 m deep, within the 1.5 cm margin of the 1 m wall: kept
-        [x_right, 0.0, -0.2],  # behind the wall: kept
-        [-x_right, 0.0, 0.5],  # in front of an invalid pixel: kept (no measurement)
-        [5.0, 0.0, 0.5],  # outside the image: kept
-        [x_right, 0.0, 2.0],  # behind the camera: kept
-    ])
+    pts = np.array(
+        [
+            [x_right, 0.0, 0.5],  # 0.5 m in front of the wall: carved
+            [x_right, 0.0, 0.01],  # 0.99 m deep, within the 1.5 cm margin of the 1 m wall: kept
+            [x_right, 0.0, -0.2],  # behind the wall: kept
+            [-x_right, 0.0, 0.5],  # in front of an invalid pixel: kept (no measurement)
+            [5.0, 0.0, 0.5],  # outside the image: kept
+            [x_right, 0.0, 2.0],  # behind the camera: kept
+        ]
+    )
     carving = FreeSpaceCarving(pts, margin=0.015)
     assert carving.add(frame) == 1
     np.testing.assert_array_equal(carving.free, [True, False, False, False, False, False])
@@ -300,10 +320,20 @@ def test_execution_moves_through_a_long_step_and_measures_it(robot):
 
     region_map = _NoMap(np.asarray(robot.camera_pose(q[0]))[:3, 3])
     observed = ObservedPoints(region_map.region, PerceptionConfig())
-    run = lambda step, spacing=None: execute_path(q, robot, capture, region_map, observed,  # noqa: E731
-                                                  (np.zeros((4, 3)), np.tile([0.0, 0.0, 1.0], (4, 1))),
-                                                  ExecutionConfig(interpolation_step=step, pose_spacing=spacing),
-                                                  d_star=0.25, replan=False)  # fmt: skip
+
+    def run(step, spacing=None):
+        return execute_path(
+            q,
+            robot,
+            capture,
+            region_map,
+            observed,
+            (np.zeros((4, 3)), np.tile([0.0, 0.0, 1.0], (4, 1))),
+            ExecutionConfig(interpolation_step=step, pose_spacing=spacing),
+            d_star=0.25,
+            replan=False,
+        )
+
     ex = run(0.05)
     assert len(ex.q) == 12 + 9 - 1  # the long step in ceil(0.409 / 0.05) = 9 steps, the other ten as they are
     assert np.abs(np.diff(ex.q, axis=0)).max() <= 0.05 + 1e-9
@@ -347,9 +377,11 @@ def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
     last = int(np.argmax(robot.sphere_link))  # a sphere of the hand: the ball sits on it at waypoint 30
     center, radius = np.asarray(robot.sphere_centers(q[30]))[last], 0.06
     pts, nrm = _sphere_points(center, radius, 800)
-    cfg = ExecutionConfig(replan=ReplanConfig(window=10, stride=5, iters_per_window=5,
-                                              energy=EnergyConfig(sphere_queries=16, normal_gradient=False)),
-                          )  # fmt: skip
+    cfg = ExecutionConfig(
+        replan=ReplanConfig(
+            window=10, stride=5, iters_per_window=5, energy=EnergyConfig(sphere_queries=16, normal_gradient=False)
+        ),
+    )
     sdf = analytic_sdf.sphere(center, radius)
     # the check itself: the chunk through the ball fails, one far from it passes
     assert "collision sphere" in check_chunk(robot, q[25], q[26:35], q[26:35], sdf, 0.0, cfg)
@@ -391,9 +423,12 @@ def test_a_chunk_failing_only_continuity_runs_as_a_checked_joint_space_move(robo
     q[6:, 6] += 0.8
     center = np.asarray(robot.camera_pose(q[0]))[:3, 3] + [0.0, 0.0, -0.6]  # 60 cm below the camera
     pts, nrm = _sphere_points(center, 0.03, 400)
-    cfg = ExecutionConfig(replan=ReplanConfig(window=10, stride=5, iters_per_window=2,
-                                              energy=EnergyConfig(sphere_queries=16, normal_gradient=False)),
-                          safety_rounds=1)  # fmt: skip
+    cfg = ExecutionConfig(
+        replan=ReplanConfig(
+            window=10, stride=5, iters_per_window=2, energy=EnergyConfig(sphere_queries=16, normal_gradient=False)
+        ),
+        safety_rounds=1,
+    )
 
     def capture(q_i, time):
         T = np.asarray(robot.camera_pose(np.asarray(q_i)), np.float64)
@@ -451,8 +486,9 @@ def test_replanning_over_a_horizon_corrects_the_path_ahead_before_the_camera_get
         return Frame(np.zeros((2, 2), np.float32), Intrinsics(1.0, 1.0, 1.0, 1.0, 2, 2), T_i, time)
 
     def run(window, q=q):
-        rc = ReplanConfig(window=window, stride=10, iters_per_window=40,
-                          energy=EnergyConfig(sphere_queries=8, normal_gradient=False))  # fmt: skip
+        rc = ReplanConfig(
+            window=window, stride=10, iters_per_window=40, energy=EnergyConfig(sphere_queries=8, normal_gradient=False)
+        )
         cfg = ExecutionConfig(replan=rc, surface_size=2048, max_gradient_norm=3.0)
         region_map = _AllUsed(center)
         ex = execute_path(q, robot, capture, region_map, _RevealedSurface(*real), prior, cfg, d_star=0.25)

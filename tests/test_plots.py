@@ -52,7 +52,9 @@ def test_error_curves_png(tmp_path):
     s1 = plots.arc_length(circle(40, 0.33))
     # independent check of the arc length: a 3/4 circle sampled by 30 points
     assert s0[-1] == pytest.approx(29 * 2 * 0.35 * np.sin(0.75 * np.pi / 29), rel=1e-12)
-    out = plots.plot_error_curves(s0, 0.01 * np.sin(s0), 0.1 * s0, s1, 0.001 * np.cos(s1), 0.01 * s1, tmp_path / "e.png")
+    out = plots.plot_error_curves(
+        s0, 0.01 * np.sin(s0), 0.1 * s0, s1, 0.001 * np.cos(s1), 0.01 * s1, tmp_path / "e.png"
+    )
     assert png_size(out) == (round(plots.CURVES_FIGSIZE[0] * plots.DPI), round(plots.CURVES_FIGSIZE[1] * plots.DPI))
     img = imread(out)[..., :3]
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 50  # not blank

@@ -30,6 +30,7 @@ hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is in the test
 from hypothesis import HealthCheck, event, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
+from replan_paths import SPHERE_CENTER, SPHERE_RADIUS  # noqa: E402
 
 from kinematics import fk  # noqa: E402
 from osvp_jax import campaign, replan  # noqa: E402
@@ -41,10 +42,10 @@ from osvp_jax.replan import window as win_ops  # noqa: E402
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, cpu_preset, fit_prior  # noqa: E402
 from osvp_jax.sdf.maps import check_frame  # noqa: E402
 from osvp_jax.world.objects import load_mesh_file, normalize_mesh  # noqa: E402
-from replan_paths import SPHERE_CENTER, SPHERE_RADIUS  # noqa: E402
 from tests import sdf_scenes as sc  # noqa: E402
 
 FUZZ = settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+
 
 def _check_object_mesh(mesh: trimesh.Trimesh) -> None:
     """What every loaded object satisfies: finite vertices, faces, resting on z = 0, centred in x, y."""
@@ -67,7 +68,9 @@ def raw_meshes(draw):
     vertices = rng.uniform(-1.0, 1.0, (n_vertices, 3)) * draw(st.sampled_from([1.0, 1e-12, 1e3]))
     faces = rng.integers(0, max(n_vertices, 1), (n_faces, 3))
     if n_vertices and draw(st.integers(0, 3)) == 0:
-        vertices[draw(st.integers(0, n_vertices - 1)), draw(st.integers(0, 2))] = draw(st.sampled_from([np.nan, np.inf]))
+        vertices[draw(st.integers(0, n_vertices - 1)), draw(st.integers(0, 2))] = draw(
+            st.sampled_from([np.nan, np.inf])
+        )
     if n_faces and draw(st.integers(0, 3)) == 0:
         faces[draw(st.integers(0, n_faces - 1)), 0] = draw(st.sampled_from([-1, n_vertices]))
     return vertices, faces
@@ -152,14 +155,25 @@ def test_a_large_mesh_loads(tmp_path):
 @st.composite
 def frames(draw):
     width, height = draw(st.integers(1, 6)), draw(st.integers(1, 5))
-    depth = draw(hnp.arrays(np.float32, (height, width), elements=st.floats(-1.0, 3.0, width=32)
-                            | st.sampled_from([np.nan, np.inf, -np.inf, 0.0])))  # fmt: skip
+    depth = draw(
+        hnp.arrays(
+            np.float32,
+            (height, width),
+            elements=st.floats(-1.0, 3.0, width=32) | st.sampled_from([np.nan, np.inf, -np.inf, 0.0]),
+        )
+    )
     angle = draw(st.floats(-np.pi, np.pi))
     T = np.eye(4)
     T[:3, :3] = trimesh.transformations.rotation_matrix(angle, [0.3, -0.5, 0.8])[:3, :3]
     T[:3, 3] = draw(hnp.arrays(np.float64, 3, elements=st.floats(-1, 1)))
-    intr = Intrinsics(fx=draw(st.floats(1.0, 500.0)), fy=draw(st.floats(1.0, 500.0)), cx=(width - 1) / 2,
-                      cy=(height - 1) / 2, width=width, height=height)  # fmt: skip
+    intr = Intrinsics(
+        fx=draw(st.floats(1.0, 500.0)),
+        fy=draw(st.floats(1.0, 500.0)),
+        cx=(width - 1) / 2,
+        cy=(height - 1) / 2,
+        width=width,
+        height=height,
+    )
     return Frame(depth=depth, intrinsics=intr, T_world_cam=T)
 
 
@@ -226,9 +240,11 @@ def test_set_cover_is_minimal_and_meets_the_demand(case):
     assert set(forced) <= set(res.selected.tolist())
     assert (A[res.selected].sum(axis=0) >= demand).all()
     best = min(
-        len(s) for r in range(len(A) + 1) for s in itertools.combinations(range(len(A)), r)
+        len(s)
+        for r in range(len(A) + 1)
+        for s in itertools.combinations(range(len(A)), r)
         if set(forced) <= set(s) and (A[list(s)].sum(axis=0) >= demand).all()
-    )  # fmt: skip
+    )
     assert res.status in ("optimal", "empty") and len(res.selected) == best
 
 
@@ -286,10 +302,16 @@ def test_view_order_refuses_bad_matrices():
 def _rows(n):
     rng = np.random.default_rng(n)
     return [
-        {"object": f"obj,{i}", "method": "ours", "seed": i, "status": ("ok", "failed")[i % 2],
-         "reason": "" if i % 2 == 0 else 'IK "failed", twice', **{k: float(rng.normal()) for k in campaign.METRIC_KEYS}}
+        {
+            "object": f"obj,{i}",
+            "method": "ours",
+            "seed": i,
+            "status": ("ok", "failed")[i % 2],
+            "reason": "" if i % 2 == 0 else 'IK "failed", twice',
+            **{k: float(rng.normal()) for k in campaign.METRIC_KEYS},
+        }
         for i in range(n)
-    ]  # fmt: skip
+    ]
 
 
 @FUZZ
@@ -343,10 +365,15 @@ REPLAN_FUZZ = settings(max_examples=4, deadline=None, derandomize=True, suppress
 # not Eq. (12), so that its step compiles in two thirds of the time; it optimizes one waypoint at a time
 # and, as by default, moves the endpoints too.
 _REPLAN_CONFIGS = {
-    "ends": replan.ReplanConfig(window=2, stride=2, iters_per_window=1, fix_endpoints=True,
-                                energy=replan.EnergyConfig(sphere_queries=32, normal_gradient=False)),
+    "ends": replan.ReplanConfig(
+        window=2,
+        stride=2,
+        iters_per_window=1,
+        fix_endpoints=True,
+        energy=replan.EnergyConfig(sphere_queries=32, normal_gradient=False),
+    ),
     "one": replan.ReplanConfig(window=1, stride=1, iters_per_window=1, nullspace=False),
-}  # fmt: skip
+}
 _SCHEDULE = {("ends", 3): [0, 1, 0, 1], ("one", 1): [0, 0, 0, 0], ("one", 2): [0, 1, 0, 1]}  # window starts
 _STEP_COMPILES: dict = {}
 
@@ -359,8 +386,11 @@ def _replanner(name: str) -> replan.Replanner:
 def _replan_params(frozen: np.ndarray) -> replan.ReplanParams:
     """Default weights, `frozen` waypoints, and the test sphere as the bound ball of sphere_queries
     (leaves of fixed dtypes: no recompilation between examples)."""
-    return replan.ReplanParams(frozen=np.asarray(frozen, bool), bound_center=np.asarray(SPHERE_CENTER, np.float32),
-                               bound_radius=np.float32(SPHERE_RADIUS))  # fmt: skip
+    return replan.ReplanParams(
+        frozen=np.asarray(frozen, bool),
+        bound_center=np.asarray(SPHERE_CENTER, np.float32),
+        bound_radius=np.float32(SPHERE_RADIUS),
+    )
 
 
 @jax.custom_jvp
@@ -386,8 +416,9 @@ def patchy_sphere(direction, cut, bad_value=0.0, bad_slope=1.0) -> Partial:
     or inf there: an SDF that is not finite in part of space). Every number is a float32 leaf, so each
     variant reuses the solver's one compilation."""
     f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
-    return Partial(_patchy_sphere, f32(SPHERE_CENTER), f32(SPHERE_RADIUS), f32(direction), f32(cut), f32(bad_value),
-                   f32(bad_slope))  # fmt: skip
+    return Partial(
+        _patchy_sphere, f32(SPHERE_CENTER), f32(SPHERE_RADIUS), f32(direction), f32(cut), f32(bad_value), f32(bad_slope)
+    )
 
 
 @jax.jit
@@ -404,8 +435,14 @@ def _queried_points(robot, q):
     return np.asarray(cams)[:k], np.asarray(centers)[:k].reshape(-1, 3)
 
 
-_DIRECTIONS = [(1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0),
-               (0.6, -0.48, 0.64)]  # fmt: skip
+_DIRECTIONS = [
+    (1.0, 0.0, 0.0),
+    (-1.0, 0.0, 0.0),
+    (0.0, 1.0, 0.0),
+    (0.0, 0.0, 1.0),
+    (0.0, 0.0, -1.0),
+    (0.6, -0.48, 0.64),
+]
 
 
 @st.composite
@@ -467,8 +504,11 @@ def test_replanner_on_nan_sdfs_and_short_paths_moves_only_its_window_and_never_w
     cams, spheres = _queried_points(robot, q0)
     cut = _cut(np.concatenate([cams, spheres]) @ d, case)
     event(case["where"])
-    for poison, bad_value, bad_slope in (("nan", np.nan, 1.0), ("inf", case["inf"], 1.0),
-                                         ("nan gradient", 0.0, np.nan)):  # fmt: skip
+    for poison, bad_value, bad_slope in (
+        ("nan", np.nan, 1.0),
+        ("inf", case["inf"], 1.0),
+        ("nan gradient", 0.0, np.nan),
+    ):
         sdf = patchy_sphere(d, cut, bad_value, bad_slope)
         _check_replanner_steps(robot, rp, name, q0, sdf, poison, d, cut, case)
     compiled = rp.step.jitted._cache_size()
@@ -556,8 +596,13 @@ def test_replanner_moves_free_endpoints_holds_fixed_ones_and_refuses_paths_short
 
 
 @settings(FUZZ, max_examples=20)
-@given(st.integers(1, 6).flatmap(lambda n: st.integers(1, n).flatmap(
-    lambda w: st.tuples(st.just(n), st.just(w), st.integers(1, w), st.integers(1, 3)))))  # fmt: skip
+@given(
+    st.integers(1, 6).flatmap(
+        lambda n: st.integers(1, n).flatmap(
+            lambda w: st.tuples(st.just(n), st.just(w), st.integers(1, w), st.integers(1, 3))
+        )
+    )
+)
 def test_window_positions_cover_the_path_and_the_last_one_ends_at_its_end(case):
     """The sweep (window_start): starts in [0, N - w], each held iters_per_window steps, 0 first, then
     stride apart, the last clamped to N - w (a window never runs past the path); then again from 0; with
@@ -640,8 +685,10 @@ def _expected_refusal(frame: Frame, region: Region | None, min_object_rays: int)
         return f"frame.depth has no valid pixel (all {valid.size} are 0, negative, NaN or inf)"
     n_obj = len(backproject(frame)[0]) if region is None else int(region.contains(backproject(frame)[0], 1e-6).sum())
     if n_obj < min_object_rays:
-        return (f"frame misses the object: {n_obj} of {int(valid.sum())} valid pixels hit the object region "
-                f"(need {min_object_rays})")  # fmt: skip
+        return (
+            f"frame misses the object: {n_obj} of {int(valid.sum())} valid pixels hit the object region "
+            f"(need {min_object_rays})"
+        )
     return None
 
 

@@ -3,18 +3,17 @@ finite differences and the visibility constraints on an analytic sphere."""
 
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from replan_paths import SPHERE_CENTER, SPHERE_RADIUS, arc_poses, ik_path
 
 import kinematics
 from osvp_jax import replan
 from osvp_jax.replan import analytic_sdf
 from osvp_jax.replan import energies as E
 from osvp_jax.replan import window as W
-from replan_paths import SPHERE_CENTER, SPHERE_RADIUS, arc_poses, ik_path
 
 N_WP = 40
 CONFIG = replan.ReplanConfig(window=20, stride=10, iters_per_window=100)
@@ -48,7 +47,9 @@ def camera_path_length(robot, q):
 # ---- groove and swamp -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("A,s,c,r,p", [(-1.0, 0.0, 0.1, 10.0, 2.0), (1.0, 0.05, 0.03, 2.0, 4.0), (-1.0, 0.2, 0.5, 0.5, 1.0)])
+@pytest.mark.parametrize(
+    "A,s,c,r,p", [(-1.0, 0.0, 0.1, 10.0, 2.0), (1.0, 0.05, 0.03, 2.0, 4.0), (-1.0, 0.2, 0.5, 0.5, 1.0)]
+)
 def test_groove_and_derivative_match_eq13(x64, A, s, c, r, p):
     g = replan.GrooveParams(A=A, s=s, c=c, r=r, p=p)
     chi = np.linspace(-0.6, 0.9, 151)
@@ -120,9 +121,9 @@ def test_bounded_collision_equals_exact_when_the_bound_ball_is_the_object(x64, p
     params = replan.ReplanParams(tau=0.05, bound_center=jnp.asarray(SPHERE_CENTER), bound_radius=SPHERE_RADIUS)
     win = W.extract(jnp.asarray(paths["good"], jnp.float64), 5, 20)
     values = jax.jit(
-    lambda win, sdf, robot, params: jnp.stack(
-        [E.collision(win, E.Context(sdf, robot, params, E.EnergyConfig(sphere_queries=k))) for k in (None, 4, 16)]
-    )
+        lambda win, sdf, robot, params: jnp.stack(
+            [E.collision(win, E.Context(sdf, robot, params, E.EnergyConfig(sphere_queries=k))) for k in (None, 4, 16)]
+        )
     )(win, sdf, robot, params)
     np.testing.assert_allclose(values[1:], values[0], rtol=1e-10)
     assert float(values[0]) > 1e-6
@@ -299,5 +300,7 @@ def test_fixed_normal_gradient_is_the_papers_chain_rule(x64, paths):
     _, e_orient, _, p = E.camera_errors(ctx, q)
     n = (np.asarray(p) - SPHERE_CENTER) / np.linalg.norm(np.asarray(p) - SPHERE_CENTER, axis=1, keepdims=True)
     J_z = np.asarray(robot.axis_jacobian(q))
-    expected = np.asarray(replan.groove_derivative(e_orient, params.groove_orient))[:, None] * np.einsum("wij,wi->wj", J_z, n)
+    expected = np.asarray(replan.groove_derivative(e_orient, params.groove_orient))[:, None] * np.einsum(
+        "wij,wi->wj", J_z, n
+    )
     np.testing.assert_allclose(g, expected, rtol=1e-9, atol=1e-12)

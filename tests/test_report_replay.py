@@ -20,9 +20,19 @@ from osvp_jax.run_folder import read_run
 CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
 # Chromium's own background services; every other request would come from the page
 BROWSER_HOSTS = ("google.com", "gvt1.com", "googleapis.com", "gstatic.com")
-QUIET_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", "--disable-background-networking",
-               "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-default-apps",
-               "--disable-domain-reliability", "--no-pings"]  # fmt: skip
+QUIET_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--hide-scrollbars",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-default-apps",
+    "--disable-domain-reliability",
+    "--no-pings",
+]
 
 
 # ---- the run's folder --------------------------------------------------------------------------
@@ -94,8 +104,15 @@ def test_the_report_shows_the_metrics_of_metrics_json_and_needs_no_network(spher
 
 
 def _chromium(url: str, out: Path, net_log: Path) -> None:
-    cmd = [CHROMIUM, *QUIET_FLAGS, "--window-size=1200,900", "--virtual-time-budget=20000",
-           f"--log-net-log={net_log}", f"--screenshot={out}", url]  # fmt: skip
+    cmd = [
+        CHROMIUM,
+        *QUIET_FLAGS,
+        "--window-size=1200,900",
+        "--virtual-time-budget=20000",
+        f"--log-net-log={net_log}",
+        f"--screenshot={out}",
+        url,
+    ]
     subprocess.run(cmd, capture_output=True, timeout=180, check=False)
     assert out.is_file(), f"Chromium wrote no screenshot of {url}"
 
@@ -107,7 +124,11 @@ def _requests(net_log: Path) -> set[str]:
     def walk(x):
         if isinstance(x, dict):
             for k, v in x.items():
-                if k in ("url", "original_url") and isinstance(v, str) and v.split(":")[0] in ("http", "https", "ws", "wss"):
+                if (
+                    k in ("url", "original_url")
+                    and isinstance(v, str)
+                    and v.split(":")[0] in ("http", "https", "ws", "wss")
+                ):
                     urls.add(v)
                 walk(v)
         elif isinstance(x, list):
@@ -118,7 +139,9 @@ def _requests(net_log: Path) -> set[str]:
     return {u for u in urls if not any(u.split("/")[2].endswith(h) for h in BROWSER_HOSTS)}
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="Chromium is absent (Debian: apt-get install chromium; .ci/run installs it)")
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="Chromium is absent (Debian: apt-get install chromium; .ci/run installs it)"
+)
 def test_the_report_draws_its_3d_view_in_a_browser_offline(sphere_run, tmp_path):
     from PIL import Image
 
@@ -140,8 +163,14 @@ def test_the_report_draws_its_3d_view_in_a_browser_offline(sphere_run, tmp_path)
 def test_a_campaign_report_links_every_trial_page(sphere_run, tmp_path):
     run_dir, _ = sphere_run
     root = tmp_path / "campaign"
-    row = {"object": "sphere", "method": "ours", "seed": 0, "status": "ok", "reason": "",
-           **{k: 0.0 for k in campaign.METRIC_KEYS}}  # fmt: skip
+    row = {
+        "object": "sphere",
+        "method": "ours",
+        "seed": 0,
+        "status": "ok",
+        "reason": "",
+        **{k: 0.0 for k in campaign.METRIC_KEYS},
+    }
     failed = {**row, "seed": 1, "status": "failed", "reason": "no IK solution"}
     trial = campaign.trial_dir_for(root, "sphere", "ours", 0)
     trial.mkdir(parents=True)
@@ -164,8 +193,10 @@ def _gl_or_skip() -> str:
     code = "from osvp_jax import replay; print(replay.select_gl_backend())"
     probe = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     if probe.returncode != 0:
-        pytest.skip("no OpenGL backend for MuJoCo here (Debian: apt-get install libosmesa6; .ci/run installs it): "
-                    + probe.stderr.strip().splitlines()[-1])  # fmt: skip
+        pytest.skip(
+            "no OpenGL backend for MuJoCo here (Debian: apt-get install libosmesa6; .ci/run installs it): "
+            + probe.stderr.strip().splitlines()[-1]
+        )
     return probe.stdout.strip()
 
 
@@ -176,8 +207,24 @@ def test_replay_writes_the_frames_the_time_stamps_ask_for_and_they_show_the_scen
     run_dir, _ = sphere_run
     out = tmp_path / "replay.gif"
     env = {**os.environ, "MUJOCO_GL": backend}
-    cmd = [sys.executable, "-m", "osvp_jax.cli", "replay", str(run_dir), "--out", str(out), "--size", "96x72",
-           "--fps", "4", "--speedup", "4", "--camera", "orbit", "--quiet"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "osvp_jax.cli",
+        "replay",
+        str(run_dir),
+        "--out",
+        str(out),
+        "--size",
+        "96x72",
+        "--fps",
+        "4",
+        "--speedup",
+        "4",
+        "--camera",
+        "orbit",
+        "--quiet",
+    ]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     expected = len(replay.video_frame_poses(read_run(run_dir).pose_times(), 4.0, 4.0)[0])

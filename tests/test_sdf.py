@@ -91,8 +91,11 @@ def test_voxelization_matches_mesh(prior):
     mesh = mp.mesh(voxel_size=0.004)
     vol_vox = vox.occupancy.sum() * vox.voxel_size**3
     assert abs(vol_vox - mesh.volume) / mesh.volume < 0.1
-    np.testing.assert_allclose(np.linalg.norm(vox.surface_points - vox.centers(vox.surface_index), axis=-1).max(),
-                               0.0, atol=np.sqrt(3) * vox.voxel_size)  # fmt: skip
+    np.testing.assert_allclose(
+        np.linalg.norm(vox.surface_points - vox.centers(vox.surface_index), axis=-1).max(),
+        0.0,
+        atol=np.sqrt(3) * vox.voxel_size,
+    )
     # Surface points lie on phi = 0 (one projection step) and their normals are unit vectors.
     assert np.median(np.abs(np.asarray(mp.phi(vox.surface_points)))) < 2e-4
     np.testing.assert_allclose(np.linalg.norm(vox.surface_normals, axis=-1), 1.0, atol=1e-5)
@@ -148,15 +151,33 @@ def test_input_gradients_match_finite_differences(x64):
     x = np.random.default_rng(2).uniform(-0.08, 0.08, (12, 3)) + np.array([0.5, 0.0, 0.1])
     phi, g = S.sdf_values_and_grads(cfg, params, jnp.asarray(x))
     h = 1e-6
-    fd = np.stack([(np.asarray(S.sdf_values(cfg, params, jnp.asarray(x + h * e)))
-                    - np.asarray(S.sdf_values(cfg, params, jnp.asarray(x - h * e)))) / (2 * h) for e in np.eye(3)], -1)  # fmt: skip
+    fd = np.stack(
+        [
+            (
+                np.asarray(S.sdf_values(cfg, params, jnp.asarray(x + h * e)))
+                - np.asarray(S.sdf_values(cfg, params, jnp.asarray(x - h * e)))
+            )
+            / (2 * h)
+            for e in np.eye(3)
+        ],
+        -1,
+    )
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-6, atol=1e-8)
     # Also outside the region (phi = box distance + network at the nearest box point), where the
     # network's part is clipped to >= 0: points chosen where it is positive and where it is clipped.
     xo = np.array([[0.75, 0.01, 0.12], [0.5, -0.3, 0.1], [0.7, 0.2, 0.3]])
     phi_o, go = S.sdf_values_and_grads(cfg, params, jnp.asarray(xo))
-    fd = np.stack([(np.asarray(S.sdf_values(cfg, params, jnp.asarray(xo + h * e)))
-                    - np.asarray(S.sdf_values(cfg, params, jnp.asarray(xo - h * e)))) / (2 * h) for e in np.eye(3)], -1)  # fmt: skip
+    fd = np.stack(
+        [
+            (
+                np.asarray(S.sdf_values(cfg, params, jnp.asarray(xo + h * e)))
+                - np.asarray(S.sdf_values(cfg, params, jnp.asarray(xo - h * e)))
+            )
+            / (2 * h)
+            for e in np.eye(3)
+        ],
+        -1,
+    )
     np.testing.assert_allclose(np.asarray(go), fd, rtol=1e-6, atol=1e-8)
     # On the box surface the inside and outside formulas agree (continuity).
     xb = np.array([[0.6, 0.02, 0.13]])  # on the face x = center + 0.1

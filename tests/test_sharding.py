@@ -12,10 +12,10 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from sharding_worker import CENTER, CONFIG, RADIUS, params_for, paths
 
 from osvp_jax import replan
 from osvp_jax.replan import analytic_sdf, sharding
-from sharding_worker import CENTER, CONFIG, RADIUS, params_for, paths
 
 TESTS = Path(__file__).resolve().parent
 # float32: rows are computed by the same code, but XLA vectorizes a local batch of 2 differently

@@ -18,7 +18,6 @@ import json
 
 import mujoco
 import numpy as np
-import pytest
 import trimesh
 
 from tests.conftest import REPO, shared_path
@@ -124,7 +123,9 @@ def test_spheres_cover_menagerie_collision_geometry():
 
     allg = np.concatenate([np.concatenate(v) for v in gaps.values()])
     summary = {b: (float((np.concatenate(v) <= 0).mean()), float(np.concatenate(v).max())) for b, v in gaps.items()}
-    msg = "per body (fraction inside, worst gap m): " + ", ".join(f"{b}: {f:.4f} {m:.4f}" for b, (f, m) in summary.items())
+    msg = "per body (fraction inside, worst gap m): " + ", ".join(
+        f"{b}: {f:.4f} {m:.4f}" for b, (f, m) in summary.items()
+    )
     assert (allg <= 0.0).mean() >= 0.995, msg
     assert (allg <= 0.0005).mean() >= 0.999, msg
     assert allg.max() <= 0.002, msg

@@ -234,7 +234,9 @@ def test_frustum_culling_changes_nothing(duck_scene, monkeypatch):
     views = [world.look_at([1.2, 0.3, 0.6], [0.1, 0.0, 0.4]), world.look_at([0.9, -0.6, 0.4], [0.3, 0.0, 0.3])]
     views.append(world.default_view(duck_scene))
     culled = [world.render(duck_scene, T, SMALL, q=q) for T in views]
-    n_culled = [len(camera._outside_frustum(duck_scene, T, np.array([1, 0, 1, 1, 0, 0], np.uint8), 0.8, 5.0)) for T in views]
+    n_culled = [
+        len(camera._outside_frustum(duck_scene, T, np.array([1, 0, 1, 1, 0, 0], np.uint8), 0.8, 5.0)) for T in views
+    ]
     monkeypatch.setattr(camera, "_outside_frustum", lambda *a: np.zeros(0, int))
     for T, frame in zip(views, culled):
         full = world.render(duck_scene, T, SMALL, q=q)
@@ -291,7 +293,9 @@ def test_frame_shapes_and_bad_poses(box_scene):
     with pytest.raises(ValueError, match="not a rotation"):
         world.render(box_scene, np.diag([1.0, 1.0, 2.0, 1.0]), intr)
     with pytest.raises(ValueError, match="fx, fy > 0"):
-        world.render(box_scene, world.default_view(box_scene), Intrinsics(fx=-1.0, fy=50.0, cx=1.0, cy=1.0, width=4, height=4))
+        world.render(
+            box_scene, world.default_view(box_scene), Intrinsics(fx=-1.0, fy=50.0, cx=1.0, cy=1.0, width=4, height=4)
+        )
 
 
 # ----------------------------------------------------------------------------------------- ground truth

@@ -350,7 +350,9 @@ def report(solid, centres, radii, seed):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument(
         "--menagerie",
         type=Path,
@@ -384,7 +386,11 @@ def main(argv=None):
         rows.append((body, len(radii), notes[body], report(solids[body], centres, radii, 1000 + i)))
         for c, r in zip(centres, radii):
             spheres.append(
-                {"body": body, "center": [round(float(x), args.decimals) for x in c], "radius": round(float(r), args.decimals)}
+                {
+                    "body": body,
+                    "center": [round(float(x), args.decimals) for x in c],
+                    "radius": round(float(r), args.decimals),
+                }
             )
 
     data = {
@@ -403,8 +409,10 @@ def main(argv=None):
         "{\n" + f'"description": {json.dumps(data["description"])},\n"spheres": [\n{lines}\n]\n' + "}\n"
     )
 
-    print(f"{'body':13s} {'n':>3s} {'cov@0mm':>8s} {'cov@1mm':>8s} {'gap max':>8s} "
-          f"{'prot mean':>9s} {'prot p95':>8s} {'prot max':>8s}  geometry")
+    print(
+        f"{'body':13s} {'n':>3s} {'cov@0mm':>8s} {'cov@1mm':>8s} {'gap max':>8s} "
+        f"{'prot mean':>9s} {'prot p95':>8s} {'prot max':>8s}  geometry"
+    )
     for body, k, note, r in rows:
         print(
             f"{body:13s} {k:3d} {100 * r['cov0']:7.2f}% {100 * r['cov1']:7.2f}% {1e3 * r['gap_max']:6.2f}mm "

@@ -6,10 +6,16 @@ into dense, evenly spaced poses and RelaxedIK-style IK to the joint-space initia
 """
 
 from osvp_jax.path.bridge import BridgeConfig, look_at_bridges
-from osvp_jax.path.interpolate import InterpolationConfig, PosePath, densify, interpolate_batch, interpolate_pose
-from osvp_jax.path.interpolate import quaternions_wxyz
-from osvp_jax.path.straight import around_sphere, avoided_radius, straight_segments
+from osvp_jax.path.interpolate import (
+    InterpolationConfig,
+    PosePath,
+    densify,
+    interpolate_batch,
+    interpolate_pose,
+    quaternions_wxyz,
+)
 from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, count_jumps, false_runs, solve_joint_path
+from osvp_jax.path.straight import around_sphere, avoided_radius, straight_segments
 
 __all__ = [
     "BridgeConfig",

@@ -53,8 +53,10 @@ class BridgeConfig:
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BridgeConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not (self.learning_rate > 0 and isinstance(self.n_steps, int) and self.n_steps >= 1):
-            raise ValueError(f"BridgeConfig needs learning_rate > 0 and an int n_steps >= 1, got "
-                             f"{self.learning_rate}, {self.n_steps}")  # fmt: skip
+            raise ValueError(
+                f"BridgeConfig needs learning_rate > 0 and an int n_steps >= 1, got "
+                f"{self.learning_rate}, {self.n_steps}"
+            )
 
 
 def _energy(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, config: BridgeConfig):
@@ -104,9 +106,15 @@ def _targets(center, surface_points, n: int) -> np.ndarray:
 
 
 def look_at_bridges(
-    robot: Robot, q: np.ndarray, original: np.ndarray, center, table_height: float, max_step: float = 0.1,
-    config: BridgeConfig = BridgeConfig(), surface_points=None,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    robot: Robot,
+    q: np.ndarray,
+    original: np.ndarray,
+    center,
+    table_height: float,
+    max_step: float = 0.1,
+    config: BridgeConfig = BridgeConfig(),
+    surface_points=None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Reshape the bridges of `bridge_jumps`' output (q (K, n) [rad], original (K,) bool) so that
     the camera keeps looking at the nearest of `surface_points` (M, 3) [m] (the prior's surface), or
     at `center` (3,) [m] without them; returns (q', original') like `bridge_jumps`, with the
@@ -130,10 +138,20 @@ def look_at_bridges(
         inner[b] = q[e]
         inner[b, : e - s] = q[s:e]
         mask[b, : e - s] = b < len(runs)
-    out = np.asarray(_optimize(jnp.asarray(inner, dtype), jnp.asarray(mask, dtype), jnp.asarray(q_a, dtype),
-                               jnp.asarray(q_b, dtype), robot, jnp.asarray(center, dtype),
-                               jnp.asarray(_targets(center, surface_points, config.n_targets), dtype),
-                               jnp.asarray(table_height + config.min_height, dtype), config), np.float64)  # fmt: skip
+    out = np.asarray(
+        _optimize(
+            jnp.asarray(inner, dtype),
+            jnp.asarray(mask, dtype),
+            jnp.asarray(q_a, dtype),
+            jnp.asarray(q_b, dtype),
+            robot,
+            jnp.asarray(center, dtype),
+            jnp.asarray(_targets(center, surface_points, config.n_targets), dtype),
+            jnp.asarray(table_height + config.min_height, dtype),
+            config,
+        ),
+        np.float64,
+    )
     pieces, flags, prev = [], [], 0
     for b, (s, e) in enumerate(runs):
         pieces.append(q[prev:s])

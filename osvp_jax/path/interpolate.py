@@ -119,7 +119,10 @@ def _bucket(n: int) -> int:
 def _padded(T_a, T_b, center, t, exact):
     n = len(t)
     m = _bucket(n)
-    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], m - n, axis=0)])
+
+    def pad(x):
+        return np.concatenate([x, np.repeat(x[-1:], m - n, axis=0)])
+
     p, R = interpolate_batch(pad(T_a), pad(T_b), np.asarray(center, np.float32), pad(t).astype(np.float32), exact)
     return np.asarray(p, np.float64)[:n], np.asarray(R, np.float64)[:n]
 
@@ -144,8 +147,9 @@ def densify(T_views, center, config: InterpolationConfig = InterpolationConfig()
         raise ValueError("a view lies at the centre c: its direction from c is undefined")
     exact = config.exact_endpoints
     if len(T) == 1:
-        return PosePath(T[:, :3, 3], T[:, :3, :3], quaternions_wxyz(T[:, :3, :3]), np.zeros(1, int),
-                        np.zeros(1), np.zeros(1, int))
+        return PosePath(
+            T[:, :3, 3], T[:, :3, :3], quaternions_wxyz(T[:, :3, :3]), np.zeros(1, int), np.zeros(1), np.zeros(1, int)
+        )
     n_seg = len(T) - 1
     fine = np.linspace(0.0, 1.0, 129)
     Ta = np.repeat(T[:-1], len(fine), axis=0)

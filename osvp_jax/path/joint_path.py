@@ -81,7 +81,10 @@ def solve_joint_path(
     dtype = robot.lower.dtype
     K = len(path)
     m = _bucket(K)
-    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])
+
+    def pad(x):
+        return np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])
+
     mask = np.arange(m) < K
     check_q(robot, q_start, name="q_start", single=True)  # shape (7,), finite
     q_start = np.asarray(q_start, np.float64)
@@ -118,9 +121,13 @@ def solve_joint_path(
         S = own.shape[1] + len(seeds)
         init = np.concatenate([own, np.broadcast_to(seeds, (nb,) + seeds.shape)], axis=1).reshape(-1, robot.n_dof)
         flat = ik_core.solve(
-            robot, jnp.asarray(np.repeat(path.p_world[rows], S, axis=0), dtype),
-            jnp.asarray(np.repeat(path.R_world_cam[rows], S, axis=0), dtype), jnp.asarray(init, dtype),
-            jnp.asarray(init, dtype), retry_weights, config.retry_ik,
+            robot,
+            jnp.asarray(np.repeat(path.p_world[rows], S, axis=0), dtype),
+            jnp.asarray(np.repeat(path.R_world_cam[rows], S, axis=0), dtype),
+            jnp.asarray(init, dtype),
+            jnp.asarray(init, dtype),
+            retry_weights,
+            config.retry_ik,
         )
         res = jax.tree.map(lambda x: np.asarray(x).reshape((nb, S) + x.shape[1:]), flat)
         rq = np.asarray(res.q, np.float64)
@@ -135,19 +142,30 @@ def solve_joint_path(
             if good[i] and j == len(cand_q) - 1:
                 continue  # the scan's own solution is still the nearest
             k = int(np.flatnonzero(rok[r])[j])
-            q[i], pos[i], rot[i], good[i] = rq[r, k], float(res.position_error[r, k]), float(res.rotation_error[r, k]), True
+            q[i], pos[i], rot[i], good[i] = (
+                rq[r, k],
+                float(res.position_error[r, k]),
+                float(res.rotation_error[r, k]),
+                True,
+            )
     if config.branch_choice:
         own = None if q_views is None else view_interpolated_seeds(path, q_views)
         q, pos, rot, good = select_branches(robot, path, q_start, q, pos, rot, good, hints, config, retry_weights, own)
     step = jumps(q)
     success = good & (step <= config.max_joint_step)
     n_fail = int((~success).sum())
-    msg = "all waypoints solved" if n_fail == 0 else (
-        f"{n_fail} of {K} waypoints failed (IK beyond {float(weights.tol_position) * 1e3:.1f} mm / "
-        f"{float(weights.tol_rotation):.3f} rad or a joint step > {config.max_joint_step} rad): first at "
-        f"index {int(np.flatnonzero(~success)[0])}")
-    return JointPath(q=q, position_error=pos, rotation_error=rot, success=success,
-                     max_joint_step=float(step.max()), message=msg)
+    msg = (
+        "all waypoints solved"
+        if n_fail == 0
+        else (
+            f"{n_fail} of {K} waypoints failed (IK beyond {float(weights.tol_position) * 1e3:.1f} mm / "
+            f"{float(weights.tol_rotation):.3f} rad or a joint step > {config.max_joint_step} rad): first at "
+            f"index {int(np.flatnonzero(~success)[0])}"
+        )
+    )
+    return JointPath(
+        q=q, position_error=pos, rotation_error=rot, success=success, max_joint_step=float(step.max()), message=msg
+    )
 
 
 def view_interpolated_seeds(path: PosePath, q_views) -> np.ndarray:
@@ -176,17 +194,34 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
     rand = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed + 1), config.n_branch_seeds), np.float64)
     seeds = np.concatenate([hints, rand])
     m = _bucket(K)
-    padk = lambda x: np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])  # noqa: E731
-    res = ik_core.solve_seeds(robot, jnp.asarray(padk(path.p_world), dtype), jnp.asarray(padk(path.R_world_cam), dtype),
-                              jnp.asarray(seeds, dtype), jnp.zeros((m, robot.n_dof), dtype), weights, config.retry_ik)  # fmt: skip
+
+    def padk(x):
+        return np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])
+
+    res = ik_core.solve_seeds(
+        robot,
+        jnp.asarray(padk(path.p_world), dtype),
+        jnp.asarray(padk(path.R_world_cam), dtype),
+        jnp.asarray(seeds, dtype),
+        jnp.zeros((m, robot.n_dof), dtype),
+        weights,
+        config.retry_ik,
+    )
     cq = np.concatenate([q[:, None], np.asarray(res.q, np.float64)[:K]], axis=1)  # (K, C, n)
     cok = np.concatenate([good[:, None], np.asarray(res.success)[:K]], axis=1)
     cpos = np.concatenate([pos[:, None], np.asarray(res.position_error, np.float64)[:K]], axis=1)
     crot = np.concatenate([rot[:, None], np.asarray(res.rotation_error, np.float64)[:K]], axis=1)
     if own is not None:
         p_pad, R_pad = jnp.asarray(padk(path.p_world), dtype), jnp.asarray(padk(path.R_world_cam), dtype)
-        r1 = ik_core.solve(robot, p_pad, R_pad, jnp.asarray(padk(own), dtype), jnp.zeros((m, robot.n_dof), dtype),
-                           weights, config.retry_ik)
+        r1 = ik_core.solve(
+            robot,
+            p_pad,
+            R_pad,
+            jnp.asarray(padk(own), dtype),
+            jnp.zeros((m, robot.n_dof), dtype),
+            weights,
+            config.retry_ik,
+        )
         cq = np.concatenate([cq, np.asarray(r1.q, np.float64)[:K, None]], axis=1)
         cok = np.concatenate([cok, np.asarray(r1.success)[:K, None]], axis=1)
         cpos = np.concatenate([cpos, np.asarray(r1.position_error, np.float64)[:K, None]], axis=1)
@@ -245,5 +280,12 @@ def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.n
     return np.concatenate(out), np.asarray(orig)
 
 
-__all__ = ["JointPath", "JointPathConfig", "bridge_jumps", "count_jumps", "false_runs", "solve_joint_path",
-           "view_interpolated_seeds"]
+__all__ = [
+    "JointPath",
+    "JointPathConfig",
+    "bridge_jumps",
+    "count_jumps",
+    "false_runs",
+    "solve_joint_path",
+    "view_interpolated_seeds",
+]

@@ -34,7 +34,10 @@ def around_sphere(a: np.ndarray, b: np.ndarray, center: np.ndarray, radius: floa
         pieces = [(a, b)]
     else:
         v = v / np.linalg.norm(v)
-        on = lambda ang: center + rho * (np.cos(ang) * u + np.sin(ang) * v)  # noqa: E731
+
+        def on(ang):
+            return center + rho * (np.cos(ang) * u + np.sin(ang) * v)
+
         n_arc = max(2, int(np.ceil(rho * (theta - alpha - beta) / spacing)) + 1)
         arc = [on(x) for x in np.linspace(alpha, theta - beta, n_arc)]
         pieces = [(a, arc[0])] + list(zip(arc[:-1], arc[1:])) + [(arc[-1], b)]

@@ -8,12 +8,32 @@ from osvp_jax.pipeline.config import ExecutionConfig, OnlineViewsConfig, Percept
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path, padded_length
 from osvp_jax.pipeline.online_views import SurfaceEstimate, add_views, surface_estimate
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_points, object_region, prior_from_map
-from osvp_jax.pipeline.run import PlanContext, PlanFn, PlanningError, PipelineResult, plan_ours, run_pipeline
+from osvp_jax.pipeline.run import PipelineResult, PlanContext, PlanFn, PlanningError, plan_ours, run_pipeline
 
 __all__ = [
-    "Capture", "Execution", "ExecutionConfig", "ObservedPoints", "OnlineViewsConfig", "SurfaceEstimate", "add_views",
-    "surface_estimate", "PerceptionConfig", "PerceptionError",
-    "PipelineConfig", "PipelineResult", "PlanContext", "PlanFn", "PlanningError", "current_surface", "execute_path",
-    "object_points", "object_region", "padded_length", "plan_ours", "prior_from_map", "run_pipeline", "surface_box",
+    "Capture",
+    "Execution",
+    "ExecutionConfig",
+    "ObservedPoints",
+    "OnlineViewsConfig",
+    "SurfaceEstimate",
+    "add_views",
+    "surface_estimate",
+    "PerceptionConfig",
+    "PerceptionError",
+    "PipelineConfig",
+    "PipelineResult",
+    "PlanContext",
+    "PlanFn",
+    "PlanningError",
+    "current_surface",
+    "execute_path",
+    "object_points",
+    "object_region",
+    "padded_length",
+    "plan_ours",
+    "prior_from_map",
+    "run_pipeline",
+    "surface_box",
     "surface_sdf",
-]  # fmt: skip
+]

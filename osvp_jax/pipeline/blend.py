@@ -42,8 +42,9 @@ def _surface_phi(points_c, points_sq, normals, normal_offsets, center, tau, lo, 
     soft = jnp.sum(w * d, axis=1)
     dist = jnp.min(d, axis=1) + (soft - jax.lax.stop_gradient(soft))  # value: nearest; gradient: smooth
     # sum_j w_j n_j . (x - s_j) = (sum_j w_j n_j) . (x - c) - sum_j w_j n_j . (s_j - c)
-    side = jnp.sum(jnp.matmul(w, normals, precision=hi_prec) * xc, axis=1) - jnp.matmul(w, normal_offsets,
-                                                                                         precision=hi_prec)  # fmt: skip
+    side = jnp.sum(jnp.matmul(w, normals, precision=hi_prec) * xc, axis=1) - jnp.matmul(
+        w, normal_offsets, precision=hi_prec
+    )
     inside_box = jnp.all((x >= lo) & (x <= hi), axis=1)  # only points in the object's box can be inside it
     return jnp.where((side < 0) & inside_box & (dist <= max_depth), -dist, dist)
 
@@ -62,13 +63,31 @@ def surface_sdf(points, normals, tau: float = 0.005, box=None) -> Partial:
         raise ValueError(f"tau must be > 0 m, got {tau}")
     lo, hi = (np.full(3, -np.inf), np.full(3, np.inf)) if box is None else (np.asarray(b, np.float64) for b in box)
     real = np.abs(pts).max(axis=1) < FAR / 2 if len(pts) else np.zeros(0, bool)
-    center = (0.5 * (lo + hi) if np.all(np.isfinite(lo) & np.isfinite(hi))
-              else pts[real].mean(axis=0) if real.any() else np.zeros(3))  # fmt: skip
+    center = (
+        0.5 * (lo + hi)
+        if np.all(np.isfinite(lo) & np.isfinite(hi))
+        else pts[real].mean(axis=0)
+        if real.any()
+        else np.zeros(3)
+    )
     max_depth = 0.5 * float(np.min(hi - lo))
     pts_c = (pts - center).astype(np.float32)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    return Partial(_surface_phi, f32(pts_c), f32(np.sum(pts_c.astype(np.float64) ** 2, axis=1)), f32(nrm),
-                   f32(np.sum(nrm * pts_c, axis=1)), f32(center), f32(tau), f32(lo), f32(hi), f32(max_depth))  # fmt: skip
+
+    def f32(a):
+        return jnp.asarray(a, jnp.float32)
+
+    return Partial(
+        _surface_phi,
+        f32(pts_c),
+        f32(np.sum(pts_c.astype(np.float64) ** 2, axis=1)),
+        f32(nrm),
+        f32(np.sum(nrm * pts_c, axis=1)),
+        f32(center),
+        f32(tau),
+        f32(lo),
+        f32(hi),
+        f32(max_depth),
+    )
 
 
 def surface_box(points: np.ndarray, lo, hi, margin: float = 0.01) -> tuple[np.ndarray, np.ndarray]:

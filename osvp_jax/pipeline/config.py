@@ -61,8 +61,9 @@ class ExecutionConfig:
     def paper(cls, **changes) -> ExecutionConfig:
         """The paper's replanning (Sec. IV-D, V): one sliding window of 20 waypoints, gradient descent
         with eta = 0.001 (Eq. 11), 40 steps per window position."""
-        replan = ReplanConfig(window=20, stride=10, iters_per_window=40,
-                              energy=EnergyConfig(sphere_queries=32, normal_gradient=False))  # fmt: skip
+        replan = ReplanConfig(
+            window=20, stride=10, iters_per_window=40, energy=EnergyConfig(sphere_queries=32, normal_gradient=False)
+        )
         return cls(**{"replan": replan, **changes})
 
     def __post_init__(self):

@@ -160,8 +160,16 @@ def _sphere_clearances(robot, q, sdf, table_height, skip: tuple[int, ...]):
     return phi.min(axis=1), table.min(axis=1)
 
 
-def check_chunk(robot, q_from: np.ndarray, q_waypoints: np.ndarray, q_through: np.ndarray, sdf, table_height: float,
-                config: ExecutionConfig, continuity: bool = True) -> str:  # fmt: skip
+def check_chunk(
+    robot,
+    q_from: np.ndarray,
+    q_waypoints: np.ndarray,
+    q_through: np.ndarray,
+    sdf,
+    table_height: float,
+    config: ExecutionConfig,
+    continuity: bool = True,
+) -> str:
     """Why the chunk may not be executed ("" if it may): q_from (7,) where the robot is, q_waypoints
     (k, 7) the chunk's waypoints, q_through (m, 7) every pose the robot passes through on the way.
     Checks the joint limits, continuity (no step between waypoints over `max_waypoint_step` in a
@@ -179,8 +187,10 @@ def check_chunk(robot, q_from: np.ndarray, q_waypoints: np.ndarray, q_through: n
         return f"a joint step of {step.max():.2f} rad between two waypoints (> {config.max_waypoint_step} rad)"
     k = len(q_through)
     q_pad = np.concatenate([q_through, np.repeat(q_through[-1:], -k % 32, axis=0)])
-    obj, tab = (np.asarray(x)[:k] for x in _sphere_clearances(robot, jnp.asarray(q_pad, robot.lower.dtype), sdf,
-                                                              table_height, (0,)))  # fmt: skip
+    obj, tab = (
+        np.asarray(x)[:k]
+        for x in _sphere_clearances(robot, jnp.asarray(q_pad, robot.lower.dtype), sdf, table_height, (0,))
+    )
     margin_mm = config.safety_margin * 1e3
     if obj.min() < config.safety_margin:
         return f"a collision sphere {obj.min() * 1e3:.1f} mm from the surface estimate (< {margin_mm:.0f} mm)"
@@ -189,13 +199,15 @@ def check_chunk(robot, q_from: np.ndarray, q_waypoints: np.ndarray, q_through: n
     return ""
 
 
-def _check(robot, q_work, steps, lo: int, stop: int, sdf, table_height: float, config: ExecutionConfig,
-           continuity: bool = True) -> str:  # fmt: skip
+def _check(
+    robot, q_work, steps, lo: int, stop: int, sdf, table_height: float, config: ExecutionConfig, continuity: bool = True
+) -> str:
     """`check_chunk` of the chunk [lo, stop) of q_work as the robot moves through it (`steps`)."""
     if not steps:
         return ""
-    return check_chunk(robot, q_work[lo - 1], q_work[lo:stop], np.asarray([q for _, q in steps]), sdf, table_height,
-                       config, continuity)  # fmt: skip
+    return check_chunk(
+        robot, q_work[lo - 1], q_work[lo:stop], np.asarray([q for _, q in steps]), sdf, table_height, config, continuity
+    )
 
 
 def step_time(dq: np.ndarray, travel: float, speed: float, velocity_limit: np.ndarray) -> float:
@@ -209,15 +221,30 @@ def _rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-def _replan_chunk(rp, state, q_work, sdf, robot, params, k: int, start: int, n: int, config: ExecutionConfig,
-                  d_star: float, counts: collections.Counter):  # fmt: skip
+def _replan_chunk(
+    rp,
+    state,
+    q_work,
+    sdf,
+    robot,
+    params,
+    k: int,
+    start: int,
+    n: int,
+    config: ExecutionConfig,
+    d_star: float,
+    counts: collections.Counter,
+):
     """Optimize the horizon at `start` (the `replan.window` waypoints from the chunk about to be
     executed on) for `iters_per_window` steps against the current map; executed waypoints stay as
     they are (n: the path's length before padding). Returns (state, q_work, (e_dist, e_orient)),
     the last two the predicted errors along the whole path after the update."""
     rc = config.replan
-    state = state._replace(q=jnp.asarray(q_work, state.q.dtype), iteration=jnp.asarray(k * rc.iters_per_window,
-                           jnp.int32), start=jnp.asarray(start, jnp.int32))  # fmt: skip
+    state = state._replace(
+        q=jnp.asarray(q_work, state.q.dtype),
+        iteration=jnp.asarray(k * rc.iters_per_window, jnp.int32),
+        start=jnp.asarray(start, jnp.int32),
+    )
     try:
         state = rp.run(state, sdf, robot, params, rc.iters_per_window)
     except ValueError:
@@ -257,11 +284,14 @@ def execute_path(
     q_work = np.concatenate([q_path, np.repeat(q_path[-1:], n_pad - n, axis=0)])
     region = online_map.region
     params = ReplanParams(
-        d_star=d_star, table_height=table_height, bound_center=np.asarray(region.center, np.float32),
-        bound_radius=float(np.linalg.norm(region.half_extent)), groove_orient=config.groove_orient,
+        d_star=d_star,
+        table_height=table_height,
+        bound_center=np.asarray(region.center, np.float32),
+        bound_radius=float(np.linalg.norm(region.half_extent)),
+        groove_orient=config.groove_orient,
         # waypoint 0 is where the camera already is: never moved
         frozen=np.concatenate([[True], np.zeros(n - 1, bool), np.ones(n_pad - n, bool)]),
-    )  # fmt: skip
+    )
     w = params.weights
     params = params.with_weights(ten=w.ten * config.smoothness_scale, curv=w.curv * config.smoothness_scale)
     timings = {"replan": 0.0, "map_update": 0.0, "capture": 0.0}
@@ -275,8 +305,14 @@ def execute_path(
 
     def current_sdf():
         kept = ~carving.free
-        pts, nrm, _, _ = current_surface(observed.points(), observed.normals(), prior_surface[0][kept],
-                                         prior_surface[1][kept], config.replace_radius, config.surface_size)  # fmt: skip
+        pts, nrm, _, _ = current_surface(
+            observed.points(),
+            observed.normals(),
+            prior_surface[0][kept],
+            prior_surface[1][kept],
+            config.replace_radius,
+            config.surface_size,
+        )
         return surface_sdf(pts, nrm, config.surface_tau, box=surface_box(pts, region.lo, region.hi))
 
     if replan:
@@ -298,16 +334,18 @@ def execute_path(
     v_lim = np.asarray(robot.velocity_limit, np.float64)
     w = params.weights
     k_safe = config.safety_weight_scale  # a failed chunk is replanned with its collision and smoothness terms raised
-    safer = params.with_weights(collision=w.collision * k_safe, table=w.table * k_safe, ten=w.ten * k_safe,
-                                curv=w.curv * k_safe)  # fmt: skip
+    safer = params.with_weights(
+        collision=w.collision * k_safe, table=w.table * k_safe, ten=w.ten * k_safe, curv=w.curv * k_safe
+    )
     for k, start in enumerate(range(0, n, rc.stride)):
         stop = min(start + rc.stride, n)
         if replan:
             t_r = time.perf_counter()
             sdf = current_sdf()
             q_before, state_before = q_work, state
-            state, q_work, (ed, eo) = _replan_chunk(rp, state, q_work, sdf, robot, params, k, start, n, config,
-                                                    d_star, counts)  # fmt: skip
+            state, q_work, (ed, eo) = _replan_chunk(
+                rp, state, q_work, sdf, robot, params, k, start, n, config, d_star, counts
+            )
             steps, T_steps = _poses_through(robot, q_work, start, stop, config)
             # the chunk is checked before it runs; one that fails is replanned with the collision, table and
             # smoothness terms raised; if it still fails, the path as it was before this chunk's replanning is
@@ -316,8 +354,9 @@ def execute_path(
             problem = _check(robot, q_work, steps, lo, stop, sdf, table_height, config)
             counts["chunks_rejected"] += bool(problem)
             for _ in range(config.safety_rounds if problem else 0):
-                state, q_work, (ed, eo) = _replan_chunk(rp, state, q_work, sdf, robot, safer, k, start, n, config,
-                                                        d_star, counts)  # fmt: skip
+                state, q_work, (ed, eo) = _replan_chunk(
+                    rp, state, q_work, sdf, robot, safer, k, start, n, config, d_star, counts
+                )
                 steps, T_steps = _poses_through(robot, q_work, start, stop, config)
                 if not (problem := _check(robot, q_work, steps, lo, stop, sdf, table_height, config)):
                     break
@@ -377,23 +416,40 @@ def execute_path(
     if stopped:
         messages.append(stopped)
     if counts["chunks_rejected"]:
-        messages.append(f"{counts['chunks_rejected']} chunks failed the check before execution (replanned with the "
-                        f"collision and smoothness terms x{config.safety_weight_scale:g})")  # fmt: skip
+        messages.append(
+            f"{counts['chunks_rejected']} chunks failed the check before execution (replanned with the "
+            f"collision and smoothness terms x{config.safety_weight_scale:g})"
+        )
     if counts["reverted"]:
-        messages.append(f"{counts['reverted']} chunks were executed as planned before their replanning (the "
-                        "replanned one failed its check)")  # fmt: skip
+        messages.append(
+            f"{counts['reverted']} chunks were executed as planned before their replanning (the "
+            "replanned one failed its check)"
+        )
     if counts["joint_moves"]:
-        messages.append(f"{counts['joint_moves']} chunks kept a joint step over {config.max_waypoint_step} rad and ran "
-                        "it as a joint-space move (every pose checked for limits and clearance)")  # fmt: skip
+        messages.append(
+            f"{counts['joint_moves']} chunks kept a joint step over {config.max_waypoint_step} rad and ran "
+            "it as a joint-space move (every pose checked for limits and clearance)"
+        )
     if counts["slowed"]:
         messages.append(f"{counts['slowed']} steps slowed below {config.speed} m/s by the joint velocity limits")
     if counts["rejected"]:
         messages.append(f"{counts['rejected']} replanning windows had a non-finite step (not applied)")
     if counts["skipped"]:
-        messages.append(f"{counts['skipped']} of {len(frames_i)} frames did not show the object and were skipped by M_c")
+        messages.append(
+            f"{counts['skipped']} of {len(frames_i)} frames did not show the object and were skipped by M_c"
+        )
     return Execution(
-        q=np.asarray(executed), T_world_cam=np.asarray(poses), waypoint_index=np.asarray(towards, int), q_initial=q_path,
-        frame_index=np.asarray(frames_i, int), frame_T_world_cam=np.asarray(frames_T).reshape(-1, 4, 4),
-        frame_time=np.asarray(frames_t), e_dist_model=e_dist, e_orient_model=e_orient, timings=timings,
-        messages=tuple(messages), n_chunks_rejected=int(counts["chunks_rejected"]), stopped=stopped,
-    )  # fmt: skip
+        q=np.asarray(executed),
+        T_world_cam=np.asarray(poses),
+        waypoint_index=np.asarray(towards, int),
+        q_initial=q_path,
+        frame_index=np.asarray(frames_i, int),
+        frame_T_world_cam=np.asarray(frames_T).reshape(-1, 4, 4),
+        frame_time=np.asarray(frames_t),
+        e_dist_model=e_dist,
+        e_orient_model=e_orient,
+        timings=timings,
+        messages=tuple(messages),
+        n_chunks_rejected=int(counts["chunks_rejected"]),
+        stopped=stopped,
+    )

@@ -106,10 +106,15 @@ def _carved(points: np.ndarray, frames: list[Frame], margin: float) -> np.ndarra
 
 
 def surface_estimate(
-    observed: tuple[np.ndarray, np.ndarray], prior_surface: tuple[np.ndarray, np.ndarray],
-    map_mesh: trimesh.Trimesh | None, frames: list[Frame], config: OnlineViewsConfig, carve_margin: float = 0.015,
-    table_height: float = 0.0, map_phi: Callable[[np.ndarray], np.ndarray] | None = None,
-) -> SurfaceEstimate:  # fmt: skip
+    observed: tuple[np.ndarray, np.ndarray],
+    prior_surface: tuple[np.ndarray, np.ndarray],
+    map_mesh: trimesh.Trimesh | None,
+    frames: list[Frame],
+    config: OnlineViewsConfig,
+    carve_margin: float = 0.015,
+    table_height: float = 0.0,
+    map_phi: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> SurfaceEstimate:
     """S and its estimated coverage (module docstring) from the observed points and their normals,
     M_p's surface points and normals ((P, 3) [m] each), M_c's marching-cubes mesh (None: no
     frontier), the frames taken so far (free-space carving) and M_c's phi (points (P, 3) -> (P,)
@@ -158,8 +163,7 @@ def _area_shares(points, normals, seen, on_table, voxel: float) -> tuple[float, 
     each voxel weighs 1 / (|n_x| + |n_y| + |n_z|) of its first point's normal."""
     if not len(points):
         return 0.0, 0.0
-    _, first, inv = np.unique(np.floor(points / voxel).astype(np.int64), axis=0, return_index=True,
-                              return_inverse=True)  # fmt: skip
+    _, first, inv = np.unique(np.floor(points / voxel).astype(np.int64), axis=0, return_index=True, return_inverse=True)
     inv = inv.ravel()
     w = 1.0 / np.maximum(np.abs(normals[first]).sum(axis=1), 1.0)
     seen_v = np.bincount(inv, weights=seen, minlength=len(first)) > 0
@@ -176,7 +180,8 @@ def concatenate(a: Execution, b: Execution) -> Execution:
     shared = 0 if a.stopped else 1
     off = len(a.q_initial) - shared
     return Execution(
-        q=np.concatenate([a.q, b.q[1:]]), T_world_cam=np.concatenate([a.T_world_cam, b.T_world_cam[1:]]),
+        q=np.concatenate([a.q, b.q[1:]]),
+        T_world_cam=np.concatenate([a.T_world_cam, b.T_world_cam[1:]]),
         waypoint_index=np.concatenate([a.waypoint_index, b.waypoint_index[1:] + off]),
         q_initial=np.concatenate([a.q_initial, b.q_initial[shared:]]),
         frame_index=np.concatenate([a.frame_index, b.frame_index + off]),
@@ -185,9 +190,10 @@ def concatenate(a: Execution, b: Execution) -> Execution:
         e_dist_model=np.concatenate([a.e_dist_model, b.e_dist_model[shared:]]),
         e_orient_model=np.concatenate([a.e_orient_model, b.e_orient_model[shared:]]),
         timings={k: a.timings.get(k, 0.0) + b.timings.get(k, 0.0) for k in {*a.timings, *b.timings}},
-        messages=a.messages + b.messages, n_chunks_rejected=a.n_chunks_rejected + b.n_chunks_rejected,
+        messages=a.messages + b.messages,
+        n_chunks_rejected=a.n_chunks_rejected + b.n_chunks_rejected,
         stopped=b.stopped or a.stopped,
-    )  # fmt: skip
+    )
 
 
 def camera_path_length(robot: Robot, q: np.ndarray) -> float:
@@ -210,10 +216,19 @@ class OnlineViews:
 
 
 def add_views(
-    execution: Execution, robot: Robot, capture: Capture, online: OnlineMap, observed: ObservedPoints,
-    prior: Prior, frames: list[Frame], config: PipelineConfig, online_config: OnlineViewsConfig, *,
-    replan: bool = True, progress: Callable[[int, int], None] | None = None,
-) -> OnlineViews:  # fmt: skip
+    execution: Execution,
+    robot: Robot,
+    capture: Capture,
+    online: OnlineMap,
+    observed: ObservedPoints,
+    prior: Prior,
+    frames: list[Frame],
+    config: PipelineConfig,
+    online_config: OnlineViewsConfig,
+    *,
+    replan: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> OnlineViews:
     """Rounds of online views after `execution` (the planned path, executed to its end or to where
     the robot stopped: the views then start from there); `frames` holds every frame taken so far and
     grows with the new ones (capture must append them)."""
@@ -226,17 +241,26 @@ def add_views(
             mesh = online.map.mesh(voxel_size=config.mesh_voxel)
         except ValueError:
             mesh = None
-        est = surface_estimate((observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals),
-                               mesh, frames, online_config, ex.carve_margin, pc.table_height,
-                               lambda p: phi_at(online.map, p))  # fmt: skip
+        est = surface_estimate(
+            (observed.points(), observed.normals()),
+            (prior.surface_points, prior.surface_normals),
+            mesh,
+            frames,
+            online_config,
+            ex.carve_margin,
+            pc.table_height,
+            lambda p: phi_at(online.map, p),
+        )
         return est, mesh
 
     est, mesh = estimate()
     stop = ""
     for round_i in range(online_config.max_rounds + 1):
         if est.observable_coverage >= online_config.target_coverage:
-            stop = (f"estimated coverage {est.observable_coverage:.3f} of the surface above the table reached the "
-                    f"target {online_config.target_coverage}")  # fmt: skip
+            stop = (
+                f"estimated coverage {est.observable_coverage:.3f} of the surface above the table reached the "
+                f"target {online_config.target_coverage}"
+            )
         elif est.n_unobserved_voxels < online_config.min_unobserved:
             stop = f"{est.n_unobserved_voxels} unobserved voxels left (< {online_config.min_unobserved})"
         elif round_i == online_config.max_rounds:
@@ -263,24 +287,39 @@ def add_views(
             path, keep = None, keep - 1
         if path is None:
             if not stop:  # no planning error: no view, or none that fits the budget
-                stop = (f"no reachable view of the unobserved surface fits the path budget ({budget_m:.2f} m, "
-                        f"{used_m:.2f} m used)" if plan.n_views >= 2
-                        else "no reachable view sees the unobserved surface")  # fmt: skip
+                stop = (
+                    f"no reachable view of the unobserved surface fits the path budget ({budget_m:.2f} m, "
+                    f"{used_m:.2f} m used)"
+                    if plan.n_views >= 2
+                    else "no reachable view sees the unobserved surface"
+                )
             break
         t0 = float(execution.frame_time[-1]) if len(execution.frame_time) else 0.0
         uncarved = ~_carved(prior.surface_points, frames, ex.carve_margin)  # what the frames so far left of M_p
         t_exec = time.perf_counter()
-        more = execute_path(path.q, robot, capture, online, observed,
-                            (prior.surface_points[uncarved], prior.surface_normals[uncarved]), ex,
-                            d_star=config.d_star, table_height=pc.table_height, replan=replan, t0=t0,
-                            progress=progress)  # fmt: skip
+        more = execute_path(
+            path.q,
+            robot,
+            capture,
+            online,
+            observed,
+            (prior.surface_points[uncarved], prior.surface_normals[uncarved]),
+            ex,
+            d_star=config.d_star,
+            table_height=pc.table_height,
+            replan=replan,
+            t0=t0,
+            progress=progress,
+        )
         execute_s += time.perf_counter() - t_exec
         execution = concatenate(execution, more)
         used_m += length
         n_added += keep - 1
-        messages.append(f"online views, round {round_i + 1}: estimated coverage {est.coverage:.3f}, "
-                        f"{keep - 1} views added for {int(est.targets.sum())} unobserved points "
-                        f"({est.n_frontier} on M_c's frontier), {length:.2f} m")  # fmt: skip
+        messages.append(
+            f"online views, round {round_i + 1}: estimated coverage {est.coverage:.3f}, "
+            f"{keep - 1} views added for {int(est.targets.sum())} unobserved points "
+            f"({est.n_frontier} on M_c's frontier), {length:.2f} m"
+        )
         est, mesh = estimate()
     messages.append(f"online views: {n_added} added, {used_m:.2f} m; {stop}")
     return OnlineViews(execution, n_added, used_m, est, tuple(messages), execute_s)
@@ -288,8 +327,9 @@ def add_views(
 
 def _first_views(plan, k: int):
     """The plan with only its first k views (in visiting order)."""
-    return dataclasses.replace(plan, T_world_cam=plan.T_world_cam[:k], q=plan.q[:k],
-                               candidate_index=plan.candidate_index[:k])  # fmt: skip
+    return dataclasses.replace(
+        plan, T_world_cam=plan.T_world_cam[:k], q=plan.q[:k], candidate_index=plan.candidate_index[:k]
+    )
 
 
 __all__ = ["OnlineViews", "SurfaceEstimate", "add_views", "concatenate", "footprint", "surface_estimate"]

@@ -11,8 +11,8 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import trimesh
 import scipy.sparse as sp
+import trimesh
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -115,8 +115,14 @@ def object_region(points: np.ndarray, T_world_cam: np.ndarray, config: Perceptio
     return Region(tuple((lo + hi) / 2), tuple((hi - lo) / 2))
 
 
-def prior_from_map(prior_map: SDFMap, voxel_size: float, mesh_voxel: float, evidence=None,
-                   evidence_radius: float = 0.03, table_height: float | None = None) -> Prior:  # fmt: skip
+def prior_from_map(
+    prior_map: SDFMap,
+    voxel_size: float,
+    mesh_voxel: float,
+    evidence=None,
+    evidence_radius: float = 0.03,
+    table_height: float | None = None,
+) -> Prior:
     """The planner's M_p from the SDF stage: surface points and normals of the voxelized phi and its
     marching-cubes mesh (Sec. IV-B); centre = the mesh's bounding-box centre. With `evidence` (E, 3),
     the visible points and their assumed back, surface points farther than evidence_radius [m] from

@@ -18,16 +18,22 @@ import numpy as np
 import trimesh
 
 from kinematics.model import Robot
-from osvp_jax.frames import Frame
+from osvp_jax.frames import Frame, backproject
 from osvp_jax.path import JointPath, PosePath, count_jumps
-from osvp_jax.pipeline.config import OnlineViewsConfig, PipelineConfig
-from osvp_jax.pipeline.online_views import add_views, surface_estimate
-from osvp_jax.pipeline.views_path import PlanningError, path_through_views
-from osvp_jax.pipeline.execute import Capture, Execution, execute_path
-from osvp_jax.frames import backproject
-from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_mask, object_region, prior_from_map
 from osvp_jax.pipeline.blend import surface_box, surface_sdf
-from osvp_jax.pipeline.perception import mirrored_points, segmented
+from osvp_jax.pipeline.config import OnlineViewsConfig, PipelineConfig
+from osvp_jax.pipeline.execute import Capture, Execution, execute_path
+from osvp_jax.pipeline.online_views import add_views, surface_estimate
+from osvp_jax.pipeline.perception import (
+    ObservedPoints,
+    PerceptionError,
+    mirrored_points,
+    object_mask,
+    object_region,
+    prior_from_map,
+    segmented,
+)
+from osvp_jax.pipeline.views_path import PlanningError, path_through_views
 from osvp_jax.planner import Prior, ViewPlan, plan_views
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior, observed_part, phi_at
 
@@ -150,8 +156,12 @@ def run_pipeline(
     views_path = path_through_views(robot, plan, prior, q_start, config, name="initial path")
     poses, joint_path, q_initial, original = views_path.poses, views_path.joint_path, views_path.q, views_path.original
     messages += list(views_path.messages)
-    phi_prior = surface_sdf(prior.surface_points, prior.surface_normals, config.execution.surface_tau,
-                            box=surface_box(prior.surface_points, region.lo, region.hi))
+    phi_prior = surface_sdf(
+        prior.surface_points,
+        prior.surface_normals,
+        config.execution.surface_tau,
+        box=surface_box(prior.surface_points, region.lo, region.hi),
+    )
     p_initial = np.asarray(robot.camera_pose(q_initial))[:, :3, 3]
     diagnostics = {
         "n_reconfigurations": count_jumps(np.concatenate([q_start[None], joint_path.q]), config.max_joint_step),
@@ -163,19 +173,28 @@ def run_pipeline(
     _progress(progress, "execution", 0, len(q_initial))
     t0 = time.perf_counter()
     execution = execute_path(
-        q_initial, robot, recorded, online, observed, (prior.surface_points, prior.surface_normals), config.execution,
-        d_star=config.d_star, table_height=pc.table_height, replan=replan,
+        q_initial,
+        robot,
+        recorded,
+        online,
+        observed,
+        (prior.surface_points, prior.surface_normals),
+        config.execution,
+        d_star=config.d_star,
+        table_height=pc.table_height,
+        replan=replan,
         capture_at=np.flatnonzero(original)[poses.view_index] if config.capture == "views" else None,
         progress=None if progress is None else (lambda d, n: progress("execution", d, n)),
-    )  # fmt: skip
+    )
     messages += list(execution.messages)
     timings["execution"] = time.perf_counter() - t0
     online_estimate = None  # the online rounds' last estimate: that of the final map, observed points and frames
     if config.online_views is not None:
         _progress(progress, "online views")
         t0 = time.perf_counter()
-        more = add_views(execution, robot, recorded, online, observed, prior, frames, config, config.online_views,
-                         replan=replan)  # fmt: skip
+        more = add_views(
+            execution, robot, recorded, online, observed, prior, frames, config, config.online_views, replan=replan
+        )
         execution = more.execution
         messages += list(more.messages)
         timings["online_views"] = time.perf_counter() - t0
@@ -192,10 +211,20 @@ def run_pipeline(
     except ValueError as err:
         recon = None
         messages.append(f"M_c has no surface to mesh: {err}")
-    estimate = online_estimate if online_estimate is not None else surface_estimate(
-        (observed.points(), observed.normals()), (prior.surface_points, prior.surface_normals), recon, frames,
-        OnlineViewsConfig(), config.execution.carve_margin, pc.table_height, lambda p: phi_at(final_map, p),
-    )  # fmt: skip
+    estimate = (
+        online_estimate
+        if online_estimate is not None
+        else surface_estimate(
+            (observed.points(), observed.normals()),
+            (prior.surface_points, prior.surface_normals),
+            recon,
+            frames,
+            OnlineViewsConfig(),
+            config.execution.carve_margin,
+            pc.table_height,
+            lambda p: phi_at(final_map, p),
+        )
+    )
     diagnostics["coverage_estimate"] = estimate.coverage
     if recon is not None and config.reconstruction_radius is not None:
         recon = observed_part(recon, cloud, config.reconstruction_radius)
@@ -205,10 +234,22 @@ def run_pipeline(
     timings["reconstruction"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
     return PipelineResult(
-        method=method, initial_frame=frame0, region=region, prior_map=prior_map, prior=prior, plan=plan,
-        pose_path=poses, joint_path=joint_path, execution=execution, final_map=final_map, reconstruction=recon,
-        cloud=cloud, timings=timings, messages=tuple(messages), diagnostics=diagnostics,
-    )  # fmt: skip
+        method=method,
+        initial_frame=frame0,
+        region=region,
+        prior_map=prior_map,
+        prior=prior,
+        plan=plan,
+        pose_path=poses,
+        joint_path=joint_path,
+        execution=execution,
+        final_map=final_map,
+        reconstruction=recon,
+        cloud=cloud,
+        timings=timings,
+        messages=tuple(messages),
+        diagnostics=diagnostics,
+    )
 
 
 __all__ = ["PlanContext", "PlanFn", "PlanningError", "PerceptionError", "PipelineResult", "plan_ours", "run_pipeline"]

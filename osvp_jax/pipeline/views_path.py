@@ -9,8 +9,16 @@ import dataclasses
 import numpy as np
 
 from kinematics.model import Robot
-from osvp_jax.path import JointPath, PosePath, avoided_radius, bridge_jumps, densify, look_at_bridges
-from osvp_jax.path import solve_joint_path, straight_segments
+from osvp_jax.path import (
+    JointPath,
+    PosePath,
+    avoided_radius,
+    bridge_jumps,
+    densify,
+    look_at_bridges,
+    solve_joint_path,
+    straight_segments,
+)
 from osvp_jax.pipeline.config import PipelineConfig
 from osvp_jax.planner import Prior, ViewPlan
 
@@ -41,16 +49,19 @@ class ViewsPath:
     messages: tuple[str, ...]
 
 
-def path_through_views(robot: Robot, plan: ViewPlan, prior: Prior, q_start: np.ndarray, config: PipelineConfig,
-                       name: str = "path") -> ViewsPath:  # fmt: skip
+def path_through_views(
+    robot: Robot, plan: ViewPlan, prior: Prior, q_start: np.ndarray, config: PipelineConfig, name: str = "path"
+) -> ViewsPath:
     """Join the plan's views from q_start (7,) [rad] (where the robot is; the plan's first view);
     `name` names the path in the messages. Raises PlanningError when the path is too long or the IK
     fails on more than half of it."""
     messages = []
     poses = join_views(plan, prior, config)
     if len(poses) > config.max_waypoints:
-        raise PlanningError(f"the {name} has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
-                            "raise the interpolation spacing")  # fmt: skip
+        raise PlanningError(
+            f"the {name} has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
+            "raise the interpolation spacing"
+        )
     joint_path = solve_joint_path(robot, poses, q_start, config.joint_path, q_hints=plan.q, q_views=plan.q)
     if not joint_path.ok:
         messages.append(f"{name} IK: {joint_path.message}")
@@ -58,8 +69,9 @@ def path_through_views(robot: Robot, plan: ViewPlan, prior: Prior, q_start: np.n
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q, original = bridge_jumps(joint_path.q, config.max_joint_step)
     if config.bridge is not None:
-        q, original = look_at_bridges(robot, q, original, plan.center, config.perception.table_height,
-                                      config.max_joint_step, config.bridge)  # fmt: skip
+        q, original = look_at_bridges(
+            robot, q, original, plan.center, config.perception.table_height, config.max_joint_step, config.bridge
+        )
     if len(q) > len(joint_path.q):
         messages.append(f"{len(q) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
     return ViewsPath(poses, joint_path, q, original, tuple(messages))

@@ -20,8 +20,7 @@ from osvp_jax.planner import ik
 from osvp_jax.planner.ordering import EXACT_MAX, joint_aware_path, shortest_open_path, sphere_avoiding_distances
 from osvp_jax.planner.prior import Prior
 from osvp_jax.planner.setcover import CoverResult, set_cover
-from osvp_jax.planner.viewspace import SOURCE_INITIAL, SOURCE_SPHERE, Candidates, ViewSpaceConfig
-from osvp_jax.planner.viewspace import reachable_candidates
+from osvp_jax.planner.viewspace import SOURCE_INITIAL, SOURCE_SPHERE, Candidates, ViewSpaceConfig, reachable_candidates
 from osvp_jax.planner.visibility import VisibilityConfig, visibility_matrix
 
 
@@ -85,7 +84,11 @@ def with_initial_view(robot: Robot, q_start: np.ndarray, cands: Candidates) -> C
 
 
 def plan_views(
-    prior: Prior, robot: Robot, q_start, config: PlannerConfig = PlannerConfig(), weights: ik.IKWeights | None = None,
+    prior: Prior,
+    robot: Robot,
+    q_start,
+    config: PlannerConfig = PlannerConfig(),
+    weights: ik.IKWeights | None = None,
     targets: np.ndarray | None = None,
 ) -> ViewPlan:
     """Plan V* for the prior M_p, starting at the robot configuration q_start (7,) [rad]. targets
@@ -98,8 +101,10 @@ def plan_views(
     timings, messages, fallback = {}, [], False
     vs = config.view_space
     if prior.is_empty:
-        messages.append("empty prior (no surface points or no mesh faces): fallback to the sphere views "
-                        "around its centre, nothing to cover")
+        messages.append(
+            "empty prior (no surface points or no mesh faces): fallback to the sphere views "
+            "around its centre, nothing to cover"
+        )
         fallback = True
         vs = dataclasses.replace(vs, n_surface_views=0, n_sphere_views=max(vs.n_sphere_views, 16))
 
@@ -112,8 +117,10 @@ def plan_views(
     timings["view_space"] = time.perf_counter() - t0
     n_reach = len(cands) - 1
     if n_reach == 0:
-        messages.append(f"none of the {cands.n_generated} candidate views is reachable (IK within the limits "
-                        "and collision-free); fallback: the current view only")
+        messages.append(
+            f"none of the {cands.n_generated} candidate views is reachable (IK within the limits "
+            "and collision-free); fallback: the current view only"
+        )
         fallback = True
 
     t0 = time.perf_counter()
@@ -139,8 +146,16 @@ def plan_views(
 
 
 def order_plan(
-    cands: Candidates, A: sp.csr_matrix, selected, cover: CoverResult | None, prior: Prior, config: PlannerConfig,
-    timings: dict, messages: list, fallback: bool, first=(0,),
+    cands: Candidates,
+    A: sp.csr_matrix,
+    selected,
+    cover: CoverResult | None,
+    prior: Prior,
+    config: PlannerConfig,
+    timings: dict,
+    messages: list,
+    fallback: bool,
+    first=(0,),
 ) -> ViewPlan:
     """Order the selected candidates (indices into `cands`, rows of A) into the shortest open path
     that begins with the candidates `first` in that order (the current view: index 0), and assemble
@@ -156,8 +171,9 @@ def order_plan(
         order, cost, exact = shortest_open_path(D, 0, config.exact_max)
         sol = np.zeros(len(order), int)
     else:
-        order, sol, cost, exact = joint_aware_path(D, Qs[selected], valid[selected], config.joint_weight, 0,
-                                                   config.exact_max)  # fmt: skip
+        order, sol, cost, exact = joint_aware_path(
+            D, Qs[selected], valid[selected], config.joint_weight, 0, config.exact_max
+        )
     if not exact:
         messages.append(f"{len(selected)} views > exact_max={config.exact_max}: order by 2-opt/Or-opt heuristic")
     for a, b in zip(first[:-1], first[1:]):

@@ -173,7 +173,10 @@ def solve(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWeights, 
 def solve_seeds(robot: Robot, p_target, R_target, seeds, q_prev, weights: IKWeights, config: IKConfig) -> IKResult:
     """Every target from every seed: p_target (B, 3), R_target (B, 3, 3), seeds (S, n_dof),
     q_prev (B, n_dof) -> IKResult with leading axes (B, S)."""
-    per_target = lambda p, R, qp: jax.vmap(lambda s: solve_single(robot, p, R, s, qp, weights, config))(seeds)
+
+    def per_target(p, R, qp):
+        return jax.vmap(lambda s: solve_single(robot, p, R, s, qp, weights, config))(seeds)
+
     return jax.vmap(per_target)(p_target, R_target, q_prev)
 
 

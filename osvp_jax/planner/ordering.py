@@ -193,8 +193,9 @@ def _chain_solutions(C: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, floa
     return sol, float(cost.min())
 
 
-def joint_aware_path(D: np.ndarray, Q: np.ndarray, valid: np.ndarray, joint_weight: float, start: int = 0,
-                     exact_max: int = EXACT_MAX) -> tuple[np.ndarray, np.ndarray, float, bool]:  # fmt: skip
+def joint_aware_path(
+    D: np.ndarray, Q: np.ndarray, valid: np.ndarray, joint_weight: float, start: int = 0, exact_max: int = EXACT_MAX
+) -> tuple[np.ndarray, np.ndarray, float, bool]:
     """Open path from view `start` (its solution 0 fixed: where the robot is) over all n views,
     choosing per view one of its IK solutions Q (n, S, d) [rad] (valid (n, S); each view needs one),
     minimizing sum D[i, j] + joint_weight * ||q_ia - q_jb|| over consecutive pairs (D [m], joint_weight

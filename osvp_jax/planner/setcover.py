@@ -73,8 +73,10 @@ def set_cover(A, k: int = 1, forced=(), time_limit: float = 10.0) -> CoverResult
     if (~coverable).any():
         notes.append(f"{int((~coverable).sum())} of {N} points are seen by no candidate (uncoverable)")
     if k > 1 and (coverable & (count < k)).any():
-        notes.append(f"{int((coverable & (count < k)).sum())} points are seen by fewer than k={k} candidates; "
-                     "their demand is clipped to their count")
+        notes.append(
+            f"{int((coverable & (count < k)).sum())} points are seen by fewer than k={k} candidates; "
+            "their demand is clipped to their count"
+        )
     if M == 0 or not coverable.any():
         sel = forced
         status = "empty"

@@ -163,7 +163,10 @@ def robot_collision_free(
 
 
 def reachable_candidates(
-    robot: Robot, prior: Prior, config: ViewSpaceConfig, weights: ik.IKWeights | None = None,
+    robot: Robot,
+    prior: Prior,
+    config: ViewSpaceConfig,
+    weights: ik.IKWeights | None = None,
     targets: np.ndarray | None = None,
 ) -> Candidates:
     """Generate the candidates (normal offsets from the surface points `targets`, see
@@ -178,7 +181,10 @@ def reachable_candidates(
     dtype = robot.lower.dtype
     seeds = ik.random_seeds(robot, jax.random.key(config.seed), config.n_seeds)
     n_pad = -(-n_gen // 32) * 32  # pad to a multiple of 32 so that candidate counts share compilations
-    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], n_pad - n_gen, axis=0)])
+
+    def pad(x):
+        return np.concatenate([x, np.repeat(x[-1:], n_pad - n_gen, axis=0)])
+
     res = ik.solve_seeds(
         robot,
         jnp.asarray(pad(p), dtype),
@@ -196,13 +202,18 @@ def reachable_candidates(
     q = q_all[np.arange(n_gen), best][found]
     T = np.asarray(robot.camera_pose(q), np.float64) if len(q) else np.zeros((0, 4, 4))
     usable = np.asarray(res.success) & free
-    Qs, valid = distinct_solutions(q_all[found], usable[found], best[found], config.n_solutions,
-                                   config.distinct_solution)  # fmt: skip
+    Qs, valid = distinct_solutions(
+        q_all[found], usable[found], best[found], config.n_solutions, config.distinct_solution
+    )
     flat = Qs.reshape(-1, robot.n_dof)
-    Ts = np.asarray(robot.camera_pose(flat), np.float64).reshape(Qs.shape[:2] + (4, 4)) if len(flat) else np.zeros(
-        Qs.shape[:2] + (4, 4))
-    return Candidates(T_world_cam=T, q=q, source=src[found], n_generated=n_gen, q_solutions=Qs, solution_valid=valid,
-                      T_solutions=Ts)  # fmt: skip
+    Ts = (
+        np.asarray(robot.camera_pose(flat), np.float64).reshape(Qs.shape[:2] + (4, 4))
+        if len(flat)
+        else np.zeros(Qs.shape[:2] + (4, 4))
+    )
+    return Candidates(
+        T_world_cam=T, q=q, source=src[found], n_generated=n_gen, q_solutions=Qs, solution_valid=valid, T_solutions=Ts
+    )
 
 
 def distinct_solutions(q_seeds: np.ndarray, usable: np.ndarray, first: np.ndarray, n_keep: int, tol: float):

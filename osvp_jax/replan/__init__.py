@@ -7,6 +7,8 @@ vmappable over a batch of paths. The SDF phi: (N, 3) -> (N,) is an argument: ana
 (`analytic_sdf`), a mesh SDF or a network (`jax.tree_util.Partial(apply_fn, params)`).
 """
 
+from osvp_jax.losses import GrooveParams, SwampParams, groove_derivative, swamp
+from osvp_jax.losses import groove as groove_fn
 from osvp_jax.replan import analytic_sdf, energies, optimizer, sharding, window
 from osvp_jax.replan.analytic_sdf import as_sdf
 from osvp_jax.replan.energies import (
@@ -20,8 +22,6 @@ from osvp_jax.replan.energies import (
     named_energy,
     total_energy,
 )
-from osvp_jax.losses import GrooveParams, SwampParams, groove_derivative, swamp
-from osvp_jax.losses import groove as groove_fn
 from osvp_jax.replan.optimizer import (
     ReplanConfig,
     Replanner,
@@ -36,9 +36,39 @@ from osvp_jax.replan.optimizer import (
 from osvp_jax.replan.sharding import ShardedState, batch_mesh, run_sharded, shard_state, step_sharded, unshard
 
 __all__ = [
-    "TERMS", "Context", "EnergyConfig", "GrooveParams", "ReplanConfig", "ReplanParams", "ReplanState", "Replanner",
-    "ShardedState", "StepInfo", "SwampParams", "Weights", "Window", "analytic_sdf", "as_sdf", "batch_mesh",
-    "camera_errors", "check_sdf", "energies", "gradient_descent", "groove_derivative", "groove_fn",
-    "make_replanner", "named_energy", "optimizer", "path_errors", "run_sharded", "shard_state", "sharding",
-    "step_sharded", "swamp", "total_energy", "unshard", "window", "window_gradient",
+    "TERMS",
+    "Context",
+    "EnergyConfig",
+    "GrooveParams",
+    "ReplanConfig",
+    "ReplanParams",
+    "ReplanState",
+    "Replanner",
+    "ShardedState",
+    "StepInfo",
+    "SwampParams",
+    "Weights",
+    "Window",
+    "analytic_sdf",
+    "as_sdf",
+    "batch_mesh",
+    "camera_errors",
+    "check_sdf",
+    "energies",
+    "gradient_descent",
+    "groove_derivative",
+    "groove_fn",
+    "make_replanner",
+    "named_energy",
+    "optimizer",
+    "path_errors",
+    "run_sharded",
+    "shard_state",
+    "sharding",
+    "step_sharded",
+    "swamp",
+    "total_energy",
+    "unshard",
+    "window",
+    "window_gradient",
 ]

@@ -31,8 +31,8 @@ from jax.custom_derivatives import SymbolicZero
 
 from kinematics import fk
 from kinematics.model import Robot
-from osvp_jax.replan.analytic_sdf import safe_norm
 from osvp_jax.losses import GrooveParams, SwampParams, groove, soft_exp, swamp
+from osvp_jax.replan.analytic_sdf import safe_norm
 
 N_NEIGHBOURS = 2  # fixed waypoints on each side of the window that enter the finite differences
 
@@ -379,9 +379,29 @@ def total_energy(window: Window, ctx: Context):
 
 
 __all__ = [
-    "Context", "EnergyConfig", "N_NEIGHBOURS", "ReplanParams", "TERMS", "Term", "Weights", "Window",
-    "WindowKinematics", "kinematics_of", "prepare",
-    "camera_errors", "camera_frames", "collision", "curvature", "distance", "joint_limits",
-    "named_energy", "orientation", "safe_normalize", "sdf_query", "sdf_value_and_grad", "table", "tension",
+    "Context",
+    "EnergyConfig",
+    "N_NEIGHBOURS",
+    "ReplanParams",
+    "TERMS",
+    "Term",
+    "Weights",
+    "Window",
+    "WindowKinematics",
+    "kinematics_of",
+    "prepare",
+    "camera_errors",
+    "camera_frames",
+    "collision",
+    "curvature",
+    "distance",
+    "joint_limits",
+    "named_energy",
+    "orientation",
+    "safe_normalize",
+    "sdf_query",
+    "sdf_value_and_grad",
+    "table",
+    "tension",
     "total_energy",
 ]

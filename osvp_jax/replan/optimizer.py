@@ -34,7 +34,14 @@ from kinematics.model import Robot
 from osvp_jax.replan import window as win_ops
 from osvp_jax.replan.analytic_sdf import as_sdf
 from osvp_jax.replan.energies import (
-    Context, EnergyConfig, ReplanParams, camera_errors, camera_frames, orientation, prepare, total_energy,
+    Context,
+    EnergyConfig,
+    ReplanParams,
+    camera_errors,
+    camera_frames,
+    orientation,
+    prepare,
+    total_energy,
 )
 
 
@@ -43,7 +50,8 @@ class ReplanConfig:
     """Static settings (hashable; changing one recompiles). window: w waypoints optimized per step
     (the paper's 20); stride: waypoints the window moves between positions; iters_per_window: steps
     at one position; nullspace: Eq. (12) on/off; fix_endpoints: keep the path's first and last
-    waypoint (the view poses) fixed; energy: which terms and how many collision spheres are queried exactly per waypoint."""
+    waypoint (the view poses) fixed; energy: which terms and how many collision spheres are queried
+    exactly per waypoint."""
 
     window: int = 20
     stride: int = 10
@@ -197,7 +205,10 @@ def _make_step(config: ReplanConfig, optimizer: optax.GradientTransformation):
         mask = win_ops.embed(active.astype(q.dtype), start, n_wp)
         q_new = jnp.clip(q + updates * mask[:, None], robot.lower, robot.upper)
         finite = finite & jnp.all(jnp.isfinite(q_new))
-        keep = lambda new, old: jnp.where(finite, new, old)  # noqa: E731
+
+        def keep(new, old):
+            return jnp.where(finite, new, old)
+
         iteration = state.iteration + 1
         new_state = ReplanState(
             q=keep(q_new, q),

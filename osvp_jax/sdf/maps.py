@@ -125,8 +125,16 @@ class MapConfig:
     invalid_is_free: bool = True  # prior: pixels without depth look through free space
 
     def loss_params(self, dtype=jnp.float32) -> LossParams:
-        return loss_params(self.truncation, self.trunc_weight, self.eik_weight, self.eik_apply_dist,
-                           self.grad_weight, self.surface_sigma, self.behind, dtype)  # fmt: skip
+        return loss_params(
+            self.truncation,
+            self.trunc_weight,
+            self.eik_weight,
+            self.eik_apply_dist,
+            self.grad_weight,
+            self.surface_sigma,
+            self.behind,
+            dtype,
+        )
 
 
 def isdf_preset() -> MapConfig:
@@ -156,8 +164,14 @@ def cpu_preset() -> MapConfig:
 
 def prior_samples(config: MapConfig) -> SampleConfig:
     """The one-frame variant of the config's samples: one window slot, back-surface and region samples."""
-    return dataclasses.replace(config.samples, n_recent=1, n_keyframes=0, rays_per_frame=config.prior_rays,
-                               n_back=config.prior_back, n_region=config.prior_region)  # fmt: skip
+    return dataclasses.replace(
+        config.samples,
+        n_recent=1,
+        n_keyframes=0,
+        rays_per_frame=config.prior_rays,
+        n_back=config.prior_back,
+        n_region=config.prior_region,
+    )
 
 
 _RAY_COLUMNS = 10  # origin (3), direction (3), depth, back, t_near, t_far
@@ -206,8 +220,15 @@ def host_rng(key) -> np.random.Generator:
     return np.random.default_rng(np.asarray(data, np.uint32).ravel().tolist())
 
 
-def frame_rays(frame: Frame, region: Region | None, config: MapConfig, rng: np.random.Generator, closing: bool,
-               name="frame", image: bool = True):  # fmt: skip
+def frame_rays(
+    frame: Frame,
+    region: Region | None,
+    config: MapConfig,
+    rng: np.random.Generator,
+    closing: bool,
+    name="frame",
+    image: bool = True,
+):
     """Rays of `frame` that pass through the object region, at most `config.rays_stored` of them
     (a uniform draw by `rng` when more hit it).
 
@@ -224,8 +245,10 @@ def frame_rays(frame: Frame, region: Region | None, config: MapConfig, rng: np.r
     is_obj = np.ones(len(p), bool) if region is None else region.contains(p, 1e-6)
     n_obj = int(is_obj.sum())
     if n_obj < config.min_object_rays:
-        raise BadFrameError(f"{name} misses the object: {n_obj} of {len(p)} valid pixels hit the object region "
-                            f"(need {config.min_object_rays})")  # fmt: skip
+        raise BadFrameError(
+            f"{name} misses the object: {n_obj} of {len(p)} valid pixels hit the object region "
+            f"(need {config.min_object_rays})"
+        )
     back = np.full(len(p), BIG)
     back_pts = np.zeros((0, 3))
     if closing:
@@ -261,10 +284,13 @@ def frame_rays(frame: Frame, region: Region | None, config: MapConfig, rng: np.r
         bz = ((o + back[:, None] * d - T[:3, 3]) @ T[:3, :3])[:, 2]
         back_z[v_idx[obj_pix], u_idx[obj_pix]] = bz[obj_pix]
     img = ProjectionImage(
-        jnp.asarray(depth_z, jnp.float32), jnp.asarray(back_z, jnp.float32), jnp.asarray(T[:3, :3], jnp.float32),
-        jnp.asarray(T[:3, 3], jnp.float32), jnp.asarray([K.fx, K.fy, K.cx, K.cy], jnp.float32),
+        jnp.asarray(depth_z, jnp.float32),
+        jnp.asarray(back_z, jnp.float32),
+        jnp.asarray(T[:3, :3], jnp.float32),
+        jnp.asarray(T[:3, 3], jnp.float32),
+        jnp.asarray([K.fx, K.fy, K.cx, K.cy], jnp.float32),
         jnp.asarray(bool(config.invalid_is_free)),
-    )  # fmt: skip
+    )
     return region, rays, img
 
 
@@ -278,9 +304,15 @@ def _store(rays_list: list[FrameRays], R: int) -> RayStore:
         arrs = [getattr(r, field) for r in rays_list]
         return jnp.asarray(np.stack(arrs)) if arrs else jnp.full((0, R), fill)
 
-    return RayStore(stack("origin", 0.0), stack("direction", 0.0), stack("depth", 1.0), stack("back", BIG),
-                    stack("t_near", 0.0), stack("t_far", 0.0),
-                    jnp.asarray([_n_rays(r) for r in rays_list], jnp.int32))  # fmt: skip
+    return RayStore(
+        stack("origin", 0.0),
+        stack("direction", 0.0),
+        stack("depth", 1.0),
+        stack("back", BIG),
+        stack("t_near", 0.0),
+        stack("t_far", 0.0),
+        jnp.asarray([_n_rays(r) for r in rays_list], jnp.int32),
+    )
 
 
 def _n_rays(r: FrameRays) -> int:
@@ -351,9 +383,20 @@ def fit_prior(frame: Frame, config: MapConfig | None = None, key=None, region: R
     samples = prior_samples(config)
     state = _init_state(params, config, 1)
     store = _store([rays], config.rays_stored)
-    state, loss = train_steps(state, params, store, jnp.zeros((1,), jnp.int32), jnp.ones((1,), bool), img,
-                              config.loss_params(), config.prior_steps, k_train, net_cfg=config.network,
-                              cfg=samples, optimizer=_OPTIMIZER)  # fmt: skip
+    state, loss = train_steps(
+        state,
+        params,
+        store,
+        jnp.zeros((1,), jnp.int32),
+        jnp.ones((1,), bool),
+        img,
+        config.loss_params(),
+        config.prior_steps,
+        k_train,
+        net_cfg=config.network,
+        cfg=samples,
+        optimizer=_OPTIMIZER,
+    )
     if not np.isfinite(float(loss)):
         warnings.warn("fit_prior: training steps were rejected (non-finite loss); the prior may be poor")
     return SDFMap(config.network, params._replace(net=state.net), region)
@@ -405,11 +448,23 @@ class _Replay(NamedTuple):
 
 def _empty_replay(n_slots: int, config: MapConfig, key) -> _Replay:
     R, n_recent = config.rays_stored, config.samples.n_recent
-    store = RayStore(jnp.zeros((n_slots, R, 3)), jnp.zeros((n_slots, R, 3)), jnp.ones((n_slots, R)),
-                     jnp.full((n_slots, R), BIG), jnp.zeros((n_slots, R)), jnp.zeros((n_slots, R)),
-                     jnp.zeros((n_slots,), jnp.int32))  # fmt: skip
-    return _Replay(store, jnp.zeros((n_recent,), jnp.int32), jnp.zeros((n_slots,), bool), jnp.zeros((), jnp.int32),
-                   jnp.zeros((), jnp.int32), key)  # fmt: skip
+    store = RayStore(
+        jnp.zeros((n_slots, R, 3)),
+        jnp.zeros((n_slots, R, 3)),
+        jnp.ones((n_slots, R)),
+        jnp.full((n_slots, R), BIG),
+        jnp.zeros((n_slots, R)),
+        jnp.zeros((n_slots, R)),
+        jnp.zeros((n_slots,), jnp.int32),
+    )
+    return _Replay(
+        store,
+        jnp.zeros((n_recent,), jnp.int32),
+        jnp.zeros((n_slots,), bool),
+        jnp.zeros((), jnp.int32),
+        jnp.zeros((), jnp.int32),
+        key,
+    )
 
 
 def _recent_slots(n_frames, n_recent: int):
@@ -424,11 +479,24 @@ def _write(store: RayStore, slot, rays, count) -> RayStore:
     return RayStore(*(a.at[slot].set(r) for a, r in zip(store[:-1], rays)), store.count.at[slot].set(count))
 
 
-@functools.partial(jax.jit, static_argnames=("net_cfg", "cfg", "keyframe_rays", "optimizer"),
-                   donate_argnames=("replay",))  # fmt: skip
-def _online_update(replay: _Replay, state: TrainState, params: SDFParams, frame, pending, schedule: _Schedule,
-                   lp: LossParams, img: ProjectionImage, *, net_cfg: NetworkConfig, cfg: SampleConfig,
-                   keyframe_rays: int, optimizer):  # fmt: skip
+@functools.partial(
+    jax.jit, static_argnames=("net_cfg", "cfg", "keyframe_rays", "optimizer"), donate_argnames=("replay",)
+)
+def _online_update(
+    replay: _Replay,
+    state: TrainState,
+    params: SDFParams,
+    frame,
+    pending,
+    schedule: _Schedule,
+    lp: LossParams,
+    img: ProjectionImage,
+    *,
+    net_cfg: NetworkConfig,
+    cfg: SampleConfig,
+    keyframe_rays: int,
+    optimizer,
+):
     """OnlineMap.update's device part in one call: store the frame's rays (`frame`, packed (R, 10)), the
     keyframe test, the keyframe's slot and the training steps (`pending` steps owed before the frame).
 
@@ -465,8 +533,9 @@ def _online_update(replay: _Replay, state: TrainState, params: SDFParams, frame,
     # Training: the frame's steps plus those pending, at most the budget.
     owed = pending + jnp.where(is_kf, steps_keyframe, steps_frame)
     steps = jnp.minimum(owed, budget)
-    state, loss = train_steps(state, params, store, recent, kf_mask, img, lp, steps, k_train, net_cfg=net_cfg,
-                              cfg=cfg, optimizer=optimizer)  # fmt: skip
+    state, loss = train_steps(
+        state, params, store, recent, kf_mask, img, lp, steps, k_train, net_cfg=net_cfg, cfg=cfg, optimizer=optimizer
+    )
     info = jnp.stack([jnp.asarray(v, jnp.float32) for v in (loss, is_kf, steps, n_explained, owed - steps, n_kf)])
     return _Replay(store, recent, kf_mask, n_kf, n_frames, key), state, info
 
@@ -544,8 +613,7 @@ class OnlineMap:
         except BadFrameError as err:
             warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=2)
             return UpdateInfo(False, False, 0, float("nan"), float("nan"), self._pending)
-        self._replay, self._state, info = self._device_update(self._replay, rays.packed, self._pending,
-                                                              self._schedule)  # fmt: skip
+        self._replay, self._state, info = self._device_update(self._replay, rays.packed, self._pending, self._schedule)
         loss, is_kf, steps, n_explained, pending, n_kf = np.asarray(info).tolist()
         self.n_frames += 1
         self._pending, self._n_keyframes = int(pending), int(n_kf)
@@ -553,14 +621,37 @@ class OnlineMap:
 
     def _device_update(self, replay: _Replay, frame: np.ndarray, pending: int, schedule: _Schedule):
         c = self.config
-        return _online_update(replay, self._state, self._params, frame, np.int32(pending), schedule, self._lp,
-                              self._no_image, net_cfg=c.network, cfg=c.samples, keyframe_rays=c.keyframe_rays,
-                              optimizer=_OPTIMIZER)  # fmt: skip
+        return _online_update(
+            replay,
+            self._state,
+            self._params,
+            frame,
+            np.int32(pending),
+            schedule,
+            self._lp,
+            self._no_image,
+            net_cfg=c.network,
+            cfg=c.samples,
+            keyframe_rays=c.keyframe_rays,
+            optimizer=_OPTIMIZER,
+        )
 
     def _train_steps(self, n_steps: int, key):
         c, r = self.config, self._replay
-        return train_steps(self._state, self._params, r.store, r.recent, r.keyframe_mask, self._no_image, self._lp,
-                           n_steps, key, net_cfg=c.network, cfg=c.samples, optimizer=_OPTIMIZER)  # fmt: skip
+        return train_steps(
+            self._state,
+            self._params,
+            r.store,
+            r.recent,
+            r.keyframe_mask,
+            self._no_image,
+            self._lp,
+            n_steps,
+            key,
+            net_cfg=c.network,
+            cfg=c.samples,
+            optimizer=_OPTIMIZER,
+        )
 
     def train(self, n_steps: int) -> float:
         """Extra steps over the stored frames without a new one (e.g. while the robot waits).

@@ -73,9 +73,22 @@ def _embed_directions() -> np.ndarray:
     """21 unit directions: one of each antipodal pair of the 42 vertices of a subdivided icosahedron."""
     t = (1.0 + 5.0**0.5) / 2.0
     v = np.array(
-        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
-         [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float
-    )  # fmt: skip
+        [
+            [-1, t, 0],
+            [1, t, 0],
+            [-1, -t, 0],
+            [1, -t, 0],
+            [0, -1, t],
+            [0, 1, t],
+            [0, -1, -t],
+            [0, 1, -t],
+            [t, 0, -1],
+            [t, 0, 1],
+            [-t, 0, -1],
+            [-t, 0, 1],
+        ],
+        float,
+    )
     v /= np.linalg.norm(v, axis=1, keepdims=True)
     d = v @ v.T
     mids = [v[i] + v[j] for i in range(12) for j in range(i + 1, 12) if d[i, j] > 0.4]  # the 30 edges
@@ -103,8 +116,9 @@ def embed(x_local: jax.Array, max_freq_log2: int) -> jax.Array:
 def _bf16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
     """lax.dot_general on bfloat16 copies of both operands, accumulated and returned in lhs's dtype."""
     del precision, preferred_element_type
-    out = jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
-                              preferred_element_type=jnp.float32)  # fmt: skip
+    out = jax.lax.dot_general(
+        lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers, preferred_element_type=jnp.float32
+    )
     return out.astype(lhs.dtype)
 
 
@@ -116,7 +130,10 @@ class SDFNet(nn.Module):
     @nn.compact
     def __call__(self, e: jax.Array) -> jax.Array:
         c = self.config
-        act = lambda h: jax.nn.softplus(c.beta * h) / c.beta  # noqa: E731
+
+        def act(h):
+            return jax.nn.softplus(c.beta * h) / c.beta
+
         init = nn.initializers.xavier_normal()
         dot = _bf16_dot_general if c.matmul_dtype == "bfloat16" else None
         h = e

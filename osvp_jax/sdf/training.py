@@ -75,8 +75,16 @@ class LossParams(NamedTuple):
     behind: jax.Array  # stratified samples reach this far behind the (back) surface [m]
 
 
-def loss_params(truncation=0.1, trunc_weight=30.0, eik_weight=0.27, eik_apply_dist=0.1, grad_weight=0.02,
-                surface_sigma=0.1, behind=0.1, dtype=jnp.float32) -> LossParams:  # fmt: skip
+def loss_params(
+    truncation=0.1,
+    trunc_weight=30.0,
+    eik_weight=0.27,
+    eik_apply_dist=0.1,
+    grad_weight=0.02,
+    surface_sigma=0.1,
+    behind=0.1,
+    dtype=jnp.float32,
+) -> LossParams:
     """iSDF's Franka-configuration values by default (references.md)."""
     vals = (truncation, trunc_weight, eik_weight, eik_apply_dist, grad_weight, surface_sigma, behind)
     return LossParams(*(jnp.asarray(v, dtype) for v in vals))
@@ -147,7 +155,10 @@ def _samples(key, store: RayStore, slots, lp: LossParams, cfg: SampleConfig):
     count = store.count[slots]  # (W,)
     u = jax.random.uniform(k_ray, (W, R))
     idx = jnp.minimum((u * count[:, None]).astype(jnp.int32), jnp.maximum(count[:, None] - 1, 0))
-    take = lambda a: a[slots[:, None], idx]  # noqa: E731
+
+    def take(a):
+        return a[slots[:, None], idx]
+
     o, d = take(store.origin), take(store.direction)  # (W, R, 3)
     D, back, t0, t1 = take(store.depth), take(store.back), take(store.t_near), take(store.t_far)
     ray_ok = jnp.broadcast_to((count > 0)[:, None], (W, R))
@@ -245,7 +256,10 @@ def _batch(key, params: SDFParams, store, slots, img, lp, cfg):
 
 def _per_sample(net, params, net_cfg, x, b, mask, offset, lp, cfg):
     p = params._replace(net=net)
-    phi_fn = lambda xx: sdf(net_cfg, p, xx)  # noqa: E731
+
+    def phi_fn(xx):
+        return sdf(net_cfg, p, xx)
+
     phi, vjp = jax.vjp(phi_fn, x)
     (grad,) = vjp(jnp.ones_like(phi))
     return sdf_losses(phi, grad, b, mask, lp, offset, cfg)
@@ -268,7 +282,10 @@ def _step(carry, key, params, store, recent, kf_mask, img, lp, net_cfg, cfg, opt
     ok = jnp.isfinite(loss) & jnp.all(
         jnp.array([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(new_net)])
     )
-    keep = lambda new, old: jax.tree_util.tree_map(lambda a, c: jnp.where(ok, a, c), new, old)  # noqa: E731
+
+    def keep(new, old):
+        return jax.tree_util.tree_map(lambda a, c: jnp.where(ok, a, c), new, old)
+
     S = state.frame_loss.shape[0]
     seg_sum = jax.ops.segment_sum(per, slot, num_segments=S)
     seg_n = jax.ops.segment_sum(mask.astype(per.dtype), slot, num_segments=S)
@@ -278,9 +295,21 @@ def _step(carry, key, params, store, recent, kf_mask, img, lp, net_cfg, cfg, opt
 
 
 @functools.partial(jax.jit, static_argnames=("net_cfg", "cfg", "optimizer"))
-def train_steps(state: TrainState, params: SDFParams, store: RayStore, recent, keyframe_mask, img: ProjectionImage,
-                lp: LossParams, n_steps, key, *, net_cfg: NetworkConfig, cfg: SampleConfig,
-                optimizer: optax.GradientTransformation):  # fmt: skip
+def train_steps(
+    state: TrainState,
+    params: SDFParams,
+    store: RayStore,
+    recent,
+    keyframe_mask,
+    img: ProjectionImage,
+    lp: LossParams,
+    n_steps,
+    key,
+    *,
+    net_cfg: NetworkConfig,
+    cfg: SampleConfig,
+    optimizer: optax.GradientTransformation,
+):
     """`n_steps` AdamW steps (a traced loop bound: any count, one compilation).
 
     Returns the new TrainState and the mean loss of the last step (NaN if every step was rejected:
@@ -289,8 +318,9 @@ def train_steps(state: TrainState, params: SDFParams, store: RayStore, recent, k
 
     def body(i, carry):
         st, _ = carry
-        return _step(st, jax.random.fold_in(key, i), params, store, recent, keyframe_mask, img, lp,
-                     net_cfg, cfg, optimizer)  # fmt: skip
+        return _step(
+            st, jax.random.fold_in(key, i), params, store, recent, keyframe_mask, img, lp, net_cfg, cfg, optimizer
+        )
 
     init = (state, jnp.asarray(jnp.nan, params.center.dtype))
     return jax.lax.fori_loop(0, n_steps, body, init)

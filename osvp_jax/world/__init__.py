@@ -21,7 +21,7 @@ from osvp_jax.world.objects import (
     rotation_up_to_z,
     shared_objects,
 )
-from osvp_jax.world.scene import SceneConfig, Scene, make_scene
+from osvp_jax.world.scene import Scene, SceneConfig, make_scene
 
 __all__ = [
     "BUILTIN_OBJECTS",

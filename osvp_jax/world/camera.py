@@ -51,7 +51,10 @@ class CameraConfig:
         if not (0.0 < self.near < self.far):
             raise ValueError(f"CameraConfig: need 0 < near < far, got near={self.near}, far={self.far}")
         if not (self.noise_rel >= 0.0 and 0.0 <= self.dropout_rate <= 1.0):
-            raise ValueError(f"CameraConfig: noise_rel must be >= 0 and dropout_rate in [0, 1], got {self.noise_rel}, {self.dropout_rate}")
+            raise ValueError(
+                f"CameraConfig: noise_rel must be >= 0 and dropout_rate in [0, 1], "
+                f"got {self.noise_rel}, {self.dropout_rate}"
+            )
         if not (0.0 <= self.dropout_start_deg <= 90.0):
             raise ValueError(f"CameraConfig: dropout_start_deg must be in [0, 90], got {self.dropout_start_deg}")
 
@@ -209,9 +212,19 @@ def render_with_mask(
     model.geom_group[culled] = _GROUP_CULLED  # geoms no ray can reach: skip them, results unchanged
     try:
         mujoco.mj_multiRay(
-            model, scene.data, np.ascontiguousarray(T_world_cam[:3, 3]), vec.ravel(), geomgroup, 1, -1,
-            geomid, dist, normal, n, cutoff,
-        )  # fmt: skip
+            model,
+            scene.data,
+            np.ascontiguousarray(T_world_cam[:3, 3]),
+            vec.ravel(),
+            geomgroup,
+            1,
+            -1,
+            geomid,
+            dist,
+            normal,
+            n,
+            cutoff,
+        )
     finally:
         model.geom_group[culled] = saved
     normal = normal.reshape(n, 3)
@@ -236,11 +249,19 @@ def render_with_mask(
     colour = palette.astype(np.float32)[np.where(hit, geomid, -1)]
     rgb = np.clip(colour * shade[:, None] + 0.5, 0, 255).astype(np.uint8)
     H, W = intrinsics.height, intrinsics.width
-    frame = Frame(depth=depth.reshape(H, W), intrinsics=intrinsics, T_world_cam=T_world_cam, time=float(time), rgb=rgb.reshape(H, W, 3))
+    frame = Frame(
+        depth=depth.reshape(H, W),
+        intrinsics=intrinsics,
+        T_world_cam=T_world_cam,
+        time=float(time),
+        rgb=rgb.reshape(H, W, 3),
+    )
     return frame, (valid & (geomid == scene.object_geom)).reshape(H, W)
 
 
-def default_view(scene: Scene, distance: float = 0.45, elevation_deg: float = 35.0, azimuth_deg: float = 180.0) -> np.ndarray:
+def default_view(
+    scene: Scene, distance: float = 0.45, elevation_deg: float = 35.0, azimuth_deg: float = 180.0
+) -> np.ndarray:
     """T_world_cam of a free camera looking at the object's centre from `distance` [m].
 
     Azimuth is measured about +z from +x (180 deg: from the robot's side), elevation above the

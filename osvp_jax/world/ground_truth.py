@@ -4,12 +4,13 @@ The planner never reads this module (it sees the world only through `Frame`s); m
 
 Signed distance (exact, from the mesh; negative inside):
   * distance: the closest point on the triangle mesh. Triangles are bucketed by size (radius of
-    their vertices about the centroid; bins doubling from 2x the median); per bucket, the k nearest centroids (KD-tree) are
-    candidates, and the closest point on each is computed exactly (Ericson, Real-Time Collision
-    Detection, 5.1.5). The result is certified exact when, in every bucket, the k-th centroid is
-    farther than the best distance plus the bucket's largest radius (no other triangle can be
-    closer); for points without that certificate (typically more than a few mm from the surface),
-    every triangle whose centroid lies within (best distance + bucket radius) is tested: exact.
+    their vertices about the centroid; bins doubling from 2x the median); per bucket, the k nearest
+    centroids (KD-tree) are candidates, and the closest point on each is computed exactly (Ericson,
+    Real-Time Collision Detection, 5.1.5). The result is certified exact when, in every bucket, the
+    k-th centroid is farther than the best distance plus the bucket's largest radius (no other
+    triangle can be closer); for points without that certificate (typically more than a few mm from
+    the surface), every triangle whose centroid lies within (best distance + bucket radius) is
+    tested: exact.
   * sign: the angle-weighted pseudo-normal of the closest feature (face, edge or vertex;
     Baerentzen & Aanaes 2005), exact for closed, consistently oriented meshes. The sign of an open
     mesh (`closed` False) is not meaningful.
@@ -20,9 +21,8 @@ Surface samples: area-weighted uniform samples with their face normals (trimesh.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import itertools
+from typing import NamedTuple
 
 import numpy as np
 import trimesh
@@ -143,9 +143,13 @@ class GroundTruth:
             raise ValueError("points must be finite (found NaN or inf)")
         batch = p.shape[:-1]
         flat = p.reshape(-1, 3)
-        parts = [self._query_flat(flat[i : i + _CHUNK]) for i in range(0, len(flat), _CHUNK)] or [self._query_flat(flat)]
+        parts = [self._query_flat(flat[i : i + _CHUNK]) for i in range(0, len(flat), _CHUNK)] or [
+            self._query_flat(flat)
+        ]
         sdf, normal, closest, face = (np.concatenate(x) for x in zip(*parts))
-        return SurfaceQuery(sdf.reshape(batch), normal.reshape(batch + (3,)), closest.reshape(batch + (3,)), face.reshape(batch))
+        return SurfaceQuery(
+            sdf.reshape(batch), normal.reshape(batch + (3,)), closest.reshape(batch + (3,)), face.reshape(batch)
+        )
 
     def sdf(self, points) -> np.ndarray:
         """Signed distance [m] to the surface, negative inside, at points (..., 3); shape (...,)."""

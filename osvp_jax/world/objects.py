@@ -149,7 +149,7 @@ def _fuse_shells(mesh: trimesh.Trimesh, source: str) -> trimesh.Trimesh:
         return mesh  # open or inconsistent pieces: leave as they are (`WorldObject.closed` says so)
     try:
         fused = trimesh.boolean.union(shells, engine="manifold")
-    except Exception as err:  # noqa: BLE001 - manifold3d raises its own types; keep the input mesh
+    except Exception as err:  # manifold3d raises its own types; keep the input mesh
         warnings.warn(f"{source}: could not fuse {len(shells)} shells ({err}); keeping them as they are", stacklevel=3)
         return mesh
     return fused if (fused.is_watertight and len(fused.faces) > 0) else mesh
@@ -164,7 +164,7 @@ def load_mesh_file(path: str | os.PathLike, *, up: str = "z", size_m: float | No
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             loaded = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as err:  # noqa: BLE001 - trimesh raises many types for unreadable files
+    except Exception as err:  # trimesh raises many types for unreadable files
         raise ValueError(f"{path}: trimesh cannot read this file ({type(err).__name__}: {err})") from err
     if not isinstance(loaded, trimesh.Trimesh):
         raise ValueError(f"{path}: the file holds no triangle mesh (trimesh returned {type(loaded).__name__})")
@@ -176,7 +176,8 @@ def load_mesh_file(path: str | os.PathLike, *, up: str = "z", size_m: float | No
 
 
 def resolve_objects_dir(objects_dir: str | os.PathLike | None = None) -> Path:
-    """The folder of objects.json: the argument, else $OSVP_JAX_OBJECTS, else $OSVP_SHARED/objects, else ../shared/objects."""
+    """The folder of objects.json: the argument, else $OSVP_JAX_OBJECTS, else $OSVP_SHARED/objects,
+    else ../shared/objects."""
     if objects_dir is not None:
         return Path(objects_dir)
     if os.environ.get("OSVP_JAX_OBJECTS"):
@@ -225,7 +226,9 @@ def make_duck() -> trimesh.Trimesh:
     return _union([body, neck, head, beak, tail])
 
 
-def _leaf(length: float, width: float, thickness: float, droop: float, yaw: float, pitch: float, base) -> trimesh.Trimesh:
+def _leaf(
+    length: float, width: float, thickness: float, droop: float, yaw: float, pitch: float, base
+) -> trimesh.Trimesh:
     """A thin, drooping leaf: a flattened ellipsoid bent down along its length, then turned and placed."""
     leaf = _ellipsoid((length / 2.0, width / 2.0, thickness / 2.0), (length / 2.0, 0.0, 0.0), 3)
     v = leaf.vertices.copy()
@@ -325,9 +328,13 @@ def load_object(
     if isinstance(obj, WorldObject):
         if size_m is None and up is None:
             return obj
-        return WorldObject(obj.name, normalize_mesh(obj.mesh, up=up or "z", size_m=size_m, source=obj.source), obj.source)
+        return WorldObject(
+            obj.name, normalize_mesh(obj.mesh, up=up or "z", size_m=size_m, source=obj.source), obj.source
+        )
     if isinstance(obj, trimesh.Trimesh):
-        return WorldObject("mesh", normalize_mesh(obj, up=up or "z", size_m=size_m, source="<trimesh.Trimesh>"), "<trimesh.Trimesh>")
+        return WorldObject(
+            "mesh", normalize_mesh(obj, up=up or "z", size_m=size_m, source="<trimesh.Trimesh>"), "<trimesh.Trimesh>"
+        )
     if isinstance(obj, str) and obj in BUILTIN_OBJECTS:
         size = BUILTIN_OBJECTS[obj][1] if size_m is None else size_m
         source = f"built-in {obj!r}"

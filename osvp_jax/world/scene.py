@@ -62,7 +62,9 @@ class SceneConfig:
         if self.robot_geoms not in _ROBOT_GEOMS:
             raise ValueError(f"SceneConfig.robot_geoms must be one of {_ROBOT_GEOMS}, got {self.robot_geoms!r}")
         if not (self.table_max_xy[0] > self.table_min_xy[0] and self.table_max_xy[1] > self.table_min_xy[1]):
-            raise ValueError(f"SceneConfig: table_max_xy {self.table_max_xy} must exceed table_min_xy {self.table_min_xy}")
+            raise ValueError(
+                f"SceneConfig: table_max_xy {self.table_max_xy} must exceed table_min_xy {self.table_min_xy}"
+            )
         if not self.table_thickness > 0 or not self.max_object_size_m > 0:
             raise ValueError("SceneConfig: table_thickness and max_object_size_m must be positive")
 
@@ -183,7 +185,7 @@ def make_scene(obj, config: SceneConfig = SceneConfig(), *, robot=None, size_m: 
     )
     try:
         model = spec.compile()
-    except Exception as err:  # noqa: BLE001 - MuJoCo raises ValueError/RuntimeError variants
+    except Exception as err:  # MuJoCo raises ValueError/RuntimeError variants
         raise ValueError(f"{obj.source}: MuJoCo could not compile the scene with this mesh ({err})") from err
     return Scene(model, obj, T_world_object, robot, config)
 
