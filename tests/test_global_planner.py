@@ -215,7 +215,7 @@ def test_joint_path_along_interpolated_poses(robot):
     assert jp.ok, jp.message
     T_sol = np.asarray(robot.camera_pose(jp.q), np.float64)
     assert np.linalg.norm(T_sol[:, :3, 3] - path.p_world, axis=1).max() <= 1e-3
-    assert jp.max_joint_step <= 0.3 and bool(robot.within_limits(jp.q).all())
+    assert jp.largest_step <= 0.3 and bool(robot.within_limits(jp.q).all())
 
 
 # --- plans ---------------------------------------------------------------------------------------

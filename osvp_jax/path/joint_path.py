@@ -45,7 +45,7 @@ class JointPath:
     position_error: np.ndarray  # (K,) [m]
     rotation_error: np.ndarray  # (K,) [rad]
     success: np.ndarray  # (K,) bool: within tolerances and no jump beyond max_joint_step
-    max_joint_step: float  # [rad]
+    largest_step: float  # [rad] the largest |q_i - q_{i-1}| in any joint along q
     message: str
 
     @property
@@ -164,7 +164,7 @@ def solve_joint_path(
         )
     )
     return JointPath(
-        q=q, position_error=pos, rotation_error=rot, success=success, max_joint_step=float(step.max()), message=msg
+        q=q, position_error=pos, rotation_error=rot, success=success, largest_step=float(step.max()), message=msg
     )
 
 

@@ -124,14 +124,10 @@ class PipelineConfig:
     execution: ExecutionConfig = ExecutionConfig()
     prior_voxel: float = 0.006  # [m] voxels of M_p for the planner's surface points
     mesh_voxel: float = 0.004  # [m] marching-cubes voxels of the meshes
-    # the reconstruction keeps M_c's surface within this distance of an observed point (sdf.observed_part);
-    # the rest is the network's guess where no ray reached (plant, seed 0: 87% of the mesh's area for ours,
-    # 72% for DM-OSVP, 40-80 mm from the object). None: the whole marching-cubes mesh
+    # [m] the reconstruction is M_c's surface within this of an observed point (sdf.observed_part); None: all of it
     reconstruction_radius: float | None = 0.01
-    max_joint_step: float = 0.1  # [rad] larger steps of the initial joint path are bridged (bridge_jumps)
-    # the bridges reshaped so that the camera looks at the object's centre (path.look_at_bridges);
-    # None: the linear joint-space bridges
-    bridge: BridgeConfig | None = BridgeConfig()
+    max_bridge_step: float = 0.1  # [rad] steps of the initial joint path larger than this are bridged (bridge_jumps)
+    bridge: BridgeConfig | None = BridgeConfig()  # bridges that look at the object (path.look_at_bridges); None: linear
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
     online_views: OnlineViewsConfig | None = None  # views added online for unseen surface; None: the planned ones only
 
@@ -151,6 +147,9 @@ class PipelineConfig:
             )
 
     def planner_config(self) -> PlannerConfig:
-        """The planner config with the view space's standoff set to d*."""
-        vs = dataclasses.replace(self.planner.view_space, standoff=self.d_star)
+        """The planner config with the view space's standoff set to d* and its table height to the
+        perception's (the one source of both)."""
+        vs = dataclasses.replace(
+            self.planner.view_space, standoff=self.d_star, table_height=self.perception.table_height
+        )
         return dataclasses.replace(self.planner, view_space=vs)

@@ -67,7 +67,7 @@ class PipelineResult:
     PipelineConfig.reconstruction_radius; None if there is no surface) and the fused point cloud
     (P, 3) of all frames' object points; timings [s] (planning_s: initial frame to initial joint
     path; total_s: everything) and messages; diagnostics: n_reconfigurations (joint steps of the
-    initial path's IK over PipelineConfig.max_joint_step: branch switches the path bridges in joint space)
+    initial path's IK over PipelineConfig.max_bridge_step: branch switches the path bridges in joint space)
     and initial_max_abs_e_dist_prior_m (the initial path's largest |phi_p(p) - d*| against M_p's
     surface points, without ground truth)."""
 
@@ -164,7 +164,7 @@ def run_pipeline(
     )
     p_initial = np.asarray(robot.camera_pose(q_initial))[:, :3, 3]
     diagnostics = {
-        "n_reconfigurations": count_jumps(np.concatenate([q_start[None], joint_path.q]), config.max_joint_step),
+        "n_reconfigurations": count_jumps(np.concatenate([q_start[None], joint_path.q]), config.max_bridge_step),
         "initial_max_abs_e_dist_prior_m": float(np.abs(np.asarray(phi_prior(p_initial)) - config.d_star).max()),
     }
     timings["path_ik"] = time.perf_counter() - t0

@@ -67,10 +67,10 @@ def path_through_views(
         messages.append(f"{name} IK: {joint_path.message}")
     if joint_path.success.mean() < 0.5:
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
-    q, original = bridge_jumps(joint_path.q, config.max_joint_step)
+    q, original = bridge_jumps(joint_path.q, config.max_bridge_step)
     if config.bridge is not None:
         q, original = look_at_bridges(
-            robot, q, original, plan.center, config.perception.table_height, config.max_joint_step, config.bridge
+            robot, q, original, plan.center, config.perception.table_height, config.max_bridge_step, config.bridge
         )
     if len(q) > len(joint_path.q):
         messages.append(f"{len(q) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
