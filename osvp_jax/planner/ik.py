@@ -31,6 +31,7 @@ import numpy as np
 from kinematics import fk
 from kinematics.model import Robot
 from osvp_jax import losses
+from osvp_jax.numerics import safe_norm
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,13 +77,6 @@ class IKResult:
     success: jax.Array  # (...,) bool: both errors within the tolerances
 
 
-def _safe_norm(x: jax.Array) -> jax.Array:
-    """|x| with a finite gradient at 0 (double where)."""
-    sq = jnp.sum(x * x)
-    pos = sq > 0.0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
 def _residual_blocks(robot: Robot, q, p_target, R_target, q_prev, free_roll: bool):
     R, p = fk.camera_transform(robot, q)
     e_p = p - p_target
@@ -92,7 +86,7 @@ def _residual_blocks(robot: Robot, q, p_target, R_target, q_prev, free_roll: boo
 
 def _objective_parts(robot, q, p_target, R_target, q_prev, w: IKWeights, free_roll: bool):
     blocks = _residual_blocks(robot, q, p_target, R_target, q_prev, free_roll)
-    norms = jnp.stack([_safe_norm(b) for b in blocks])
+    norms = jnp.stack([safe_norm(b) for b in blocks])
     weights = jnp.stack([jnp.asarray(w.position), jnp.asarray(w.orientation), jnp.asarray(w.smoothness)])
     g = losses.groove(norms, losses.GrooveParams(c=w.groove_c, r=w.groove_r, p=w.groove_p))
     lim = losses.swamp(q, robot.lower, robot.upper)

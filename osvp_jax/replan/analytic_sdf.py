@@ -12,12 +12,7 @@ import jax
 import jax.numpy as jnp
 from jax.tree_util import Partial
 
-
-def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
-    """||v|| along `axis` with a zero (not NaN) gradient at v = 0 (double-where)."""
-    sq = jnp.sum(jnp.square(v), axis=axis)
-    nonzero = sq > 0
-    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+from osvp_jax.numerics import safe_norm
 
 
 def _check_points(x: jax.Array) -> None:

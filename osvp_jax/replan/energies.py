@@ -32,7 +32,7 @@ from jax.custom_derivatives import SymbolicZero
 from kinematics import fk
 from kinematics.model import Robot
 from osvp_jax.losses import GrooveParams, SwampParams, groove, soft_exp, swamp
-from osvp_jax.replan.analytic_sdf import safe_norm
+from osvp_jax.numerics import safe_norm
 
 N_NEIGHBOURS = 2  # fixed waypoints on each side of the window that enter the finite differences
 

@@ -27,6 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from osvp_jax.numerics import safe_norm
+
 
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
@@ -159,17 +161,10 @@ def init_params(config: NetworkConfig, key: jax.Array, center, half_extent, dtyp
     return SDFParams(net, jnp.asarray(center, dtype).reshape(3), jnp.asarray(half_extent, dtype).reshape(3))
 
 
-def _safe_norm(v: jax.Array) -> jax.Array:
-    """||v|| along the last axis with a finite gradient at v = 0 (double-where)."""
-    sq = jnp.sum(v * v, axis=-1)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
 def box_sdf(p_local: jax.Array, half_extent: jax.Array) -> jax.Array:
     """Signed distance to an axis-aligned box centred at the origin (negative inside) [m]."""
     q = jnp.abs(p_local) - half_extent
-    return _safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
 
 
 def network_sdf(config: NetworkConfig, params: SDFParams, p_world: jax.Array) -> jax.Array:

@@ -1,0 +1,16 @@
+"""Numerical helpers shared by the stages."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
+    """||v|| along `axis`, 0 at v = 0 with a zero (not NaN) gradient there (double-where)."""
+    sq = jnp.sum(jnp.square(v), axis=axis)
+    nonzero = sq > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
+
+
+__all__ = ["safe_norm"]
