@@ -237,7 +237,7 @@ def remeasure_campaign(out_dir, config: TrialConfig = TrialConfig(), progress: b
     recorded (they need the frames). Rewrites results.csv, table.md and summary.json; returns the rows.
     ValueError naming the file for a missing results.csv or trajectory."""
     from osvp_jax import campaign
-    from osvp_jax.pipeline.execute import poses_along
+    from osvp_jax.pipeline import poses_along
 
     out = Path(out_dir)
     csv_path = out / "results.csv"

@@ -113,3 +113,15 @@ def test_the_rules_catch_a_planning_stage_that_reads_the_world(tmp_path):
     bad.write_text("def f():\n    from osvp_jax import world\n    import mujoco\n", encoding="utf-8")
     assert {"osvp_jax.world", "mujoco"} <= _imports(bad)
     assert RANK[_stage("osvp_jax.world")] < RANK["osvp_jax.sdf"]  # allowed by rank alone: the planning rule stops it
+
+
+@pytest.mark.parametrize("name,path", MODULES, ids=[n for n, _ in MODULES])
+def test_no_module_imports_another_modules_private_names(name, path):
+    private = [
+        f"{node.module}.{a.name}"
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8")))
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and (node.module or "").split(".")[0] in RANK
+        for a in node.names
+        if a.name.startswith("_") and a.name != "__version__"
+    ]
+    assert not private, f"{name} imports private names: {private}"

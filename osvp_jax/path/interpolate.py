@@ -111,14 +111,14 @@ def interpolate_batch(T_a, T_b, center, t, exact_endpoints: bool = True):
     return jax.vmap(lambda A, B, s: interpolate_pose(A, B, center, s, exact_endpoints))(T_a, T_b, t)
 
 
-def _bucket(n: int) -> int:
+def padded_size(n: int) -> int:
     """Pad sizes to powers of two (at least 64) so that path lengths do not each recompile."""
     return max(64, 1 << (n - 1).bit_length())
 
 
 def _padded(T_a, T_b, center, t, exact):
     n = len(t)
-    m = _bucket(n)
+    m = padded_size(n)
 
     def pad(x):
         return np.concatenate([x, np.repeat(x[-1:], m - n, axis=0)])
@@ -177,4 +177,12 @@ def densify(T_views, center, config: InterpolationConfig = InterpolationConfig()
     return PosePath(p, R, quaternions_wxyz(R), seg, t, view_index)
 
 
-__all__ = ["InterpolationConfig", "PosePath", "densify", "interpolate_batch", "interpolate_pose", "quaternions_wxyz"]
+__all__ = [
+    "InterpolationConfig",
+    "PosePath",
+    "densify",
+    "interpolate_batch",
+    "interpolate_pose",
+    "padded_size",
+    "quaternions_wxyz",
+]

@@ -19,7 +19,7 @@ import numpy as np
 
 from kinematics import check_q
 from kinematics.model import Robot
-from osvp_jax.path.interpolate import PosePath, _bucket
+from osvp_jax.path.interpolate import PosePath, padded_size
 from osvp_jax.planner import ik as ik_core
 
 
@@ -80,7 +80,7 @@ def solve_joint_path(
     weights = weights if weights is not None else ik_core.IKWeights(smoothness=0.01)
     dtype = robot.lower.dtype
     K = len(path)
-    m = _bucket(K)
+    m = padded_size(K)
 
     def pad(x):
         return np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])
@@ -193,7 +193,7 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
     dtype = robot.lower.dtype
     rand = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed + 1), config.n_branch_seeds), np.float64)
     seeds = np.concatenate([hints, rand])
-    m = _bucket(K)
+    m = padded_size(K)
 
     def padk(x):
         return np.concatenate([x, np.repeat(x[-1:], m - K, axis=0)])

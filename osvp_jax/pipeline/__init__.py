@@ -5,7 +5,7 @@ windowed execution with online mapping and replanning. The world is read only th
 
 from osvp_jax.pipeline.blend import current_surface, surface_box, surface_sdf
 from osvp_jax.pipeline.config import ExecutionConfig, OnlineViewsConfig, PerceptionConfig, PipelineConfig
-from osvp_jax.pipeline.execute import Capture, Execution, execute_path, padded_length
+from osvp_jax.pipeline.execute import Capture, Execution, execute_path, padded_length, poses_along
 from osvp_jax.pipeline.online_views import SurfaceEstimate, add_views, surface_estimate
 from osvp_jax.pipeline.perception import ObservedPoints, PerceptionError, object_points, object_region, prior_from_map
 from osvp_jax.pipeline.run import PipelineResult, PlanContext, PlanFn, PlanningError, plan_ours, run_pipeline
@@ -32,6 +32,7 @@ __all__ = [
     "object_region",
     "padded_length",
     "plan_ours",
+    "poses_along",
     "prior_from_map",
     "run_pipeline",
     "surface_box",
