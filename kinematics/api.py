@@ -9,13 +9,16 @@ FK itself accepts q outside the joint limits: optimizers pass through such value
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from kinematics import fk, jacobians
-from kinematics.model import Robot
+
+if TYPE_CHECKING:  # annotations only: kinematics.model imports this module's users
+    from kinematics.model import Robot
 
 
 def check_q(robot: Robot, q, name: str = "q", single: bool = False) -> jax.Array:

@@ -6,10 +6,13 @@ static tree: T_world_link = T_world_parent * T_parent_link(fixed) * RotAxis(q_jo
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
 import jax.numpy as jnp
 
-from kinematics.model import Robot
+if TYPE_CHECKING:  # annotations only: kinematics.model imports this module's users
+    from kinematics.model import Robot
 
 
 def axis_angle_rotation(axis: jax.Array, angle: jax.Array) -> jax.Array:

@@ -15,11 +15,15 @@ Jacobian with central finite differences and with MuJoCo's mj_jacSite / mj_jacBo
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import jax
 import jax.numpy as jnp
 
 from kinematics import fk
-from kinematics.model import Robot
+
+if TYPE_CHECKING:  # annotations only: kinematics.model imports this module's users
+    from kinematics.model import Robot
 
 
 def _ancestor_joints(robot: Robot, link: int) -> tuple[int, ...]:

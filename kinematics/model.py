@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from kinematics import api
+
 PANDA_DIR = Path(__file__).resolve().parent / "panda"
 PANDA_MJCF = PANDA_DIR / "panda.xml"
 PANDA_SPHERES = PANDA_DIR / "panda_spheres.json"
@@ -81,56 +83,38 @@ class Robot:
     # The kinematics, with input checks and batching; see kinematics.fk and kinematics.jacobians.
     def link_poses(self, q) -> jax.Array:
         """T_world_link of every link, (..., n_links, 4, 4), for q of shape (..., n_dof)."""
-        from kinematics import api
-
         return api.link_poses(self, q)
 
     def camera_pose(self, q) -> jax.Array:
         """T_world_cam, (..., 4, 4); camera +z is the optical axis."""
-        from kinematics import api
-
         return api.camera_pose(self, q)
 
     def sphere_centers(self, q) -> jax.Array:
         """Collision sphere centres in the world, (..., n_spheres, 3); radii in `sphere_radii`."""
-        from kinematics import api
-
         return api.sphere_centers(self, q)
 
     def camera_jacobian(self, q) -> jax.Array:
         """6 x n_dof geometric Jacobian of the camera frame: rows (v; omega) in the world frame."""
-        from kinematics import api
-
         return api.camera_jacobian(self, q)
 
     def position_jacobian(self, q) -> jax.Array:
         """J_p = d p_cam / d q, (..., 3, n_dof)."""
-        from kinematics import api
-
         return api.position_jacobian(self, q)
 
     def axis_jacobian(self, q) -> jax.Array:
         """J_z = d z_c / d q, (..., 3, n_dof), z_c the camera's optical axis in the world (Eq. 2)."""
-        from kinematics import api
-
         return api.axis_jacobian(self, q)
 
     def nullspace(self, q, damping: float = 1e-3) -> jax.Array:
         """Damped nullspace projector of J_p, N = I - J_p^+ J_p, (..., n_dof, n_dof) (Eq. 12)."""
-        from kinematics import api
-
         return api.nullspace(self, q, damping)
 
     def manipulability(self, q) -> jax.Array:
         """Yoshikawa manipulability sqrt(det(J J^T)) of the camera's geometric Jacobian, (...,)."""
-        from kinematics import api
-
         return api.manipulability(self, q)
 
     def within_limits(self, q, tol: float = 0.0) -> jax.Array:
         """True where lower - tol <= q <= upper + tol for every joint, (...,)."""
-        from kinematics import api
-
         return api.within_limits(self, q, tol)
 
 
