@@ -21,12 +21,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from osvp_jax import files, metrics, world
+from osvp_jax import files, ik, metrics, world
 from osvp_jax.campaign import METRIC_KEYS
 from osvp_jax.campaign import VALID_METHODS as METHODS
 from osvp_jax.frames import Frame, Intrinsics
 from osvp_jax.pipeline import PerceptionError, PipelineConfig, PipelineResult, PlanningError, plan_ours, run_pipeline
-from osvp_jax.planner import Prior, ik
+from osvp_jax.planner import Prior
 from osvp_jax.planner.viewspace import ViewSpaceConfig, look_at_rotation, robot_collision_free
 
 

@@ -18,6 +18,7 @@ RANK = {
     "osvp_jax.numerics": 0,
     "osvp_jax.world": 1,
     "osvp_jax.sdf": 2,
+    "osvp_jax.ik": 2,
     "osvp_jax.planner": 3,
     "osvp_jax.path": 4,
     "osvp_jax.replan": 5,
@@ -39,6 +40,7 @@ PLANNING = (
     "osvp_jax.replan",
     "osvp_jax.pipeline",
     "osvp_jax.losses",
+    "osvp_jax.ik",
     "osvp_jax.baselines",
 )
 

@@ -403,8 +403,8 @@ def test_joint_aware_path_equals_brute_force(seed):
 def test_free_roll_path_ik_avoids_the_reconfigurations_of_a_recorded_segment(robot):
     """Two consecutive views of the toy duck's plan (seed 0) where the IK with the views' roll imposed
     switches branches three times; with the roll about the optical axis free it follows them."""
+    from osvp_jax.ik import IKConfig
     from osvp_jax.path import JointPathConfig, count_jumps
-    from osvp_jax.planner import IKConfig
 
     case = np.load(Path(__file__).parent / "data" / "duck_segment_reconfigures.npz")
     path = densify(case["T_views"], case["center"], InterpolationConfig(spacing=0.01))

@@ -19,8 +19,8 @@ import numpy as np
 
 from kinematics import check_q
 from kinematics.model import Robot
+from osvp_jax import ik as ik_core
 from osvp_jax.path.interpolate import PosePath, padded_size
-from osvp_jax.planner import ik as ik_core
 
 
 @dataclasses.dataclass(frozen=True)

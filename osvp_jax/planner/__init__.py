@@ -5,9 +5,8 @@
     plan = plan_views(prior, robot, q_start)          # ViewPlan: ordered views, q, coverage, timings
 """
 
-from osvp_jax.planner import ik, ordering, setcover, viewspace, visibility
+from osvp_jax.planner import ordering, setcover, viewspace, visibility
 from osvp_jax.planner.global_planner import PlannerConfig, ViewPlan, order_plan, plan_views, with_initial_view
-from osvp_jax.planner.ik import IKConfig, IKResult, IKWeights
 from osvp_jax.planner.ordering import held_karp, heuristic_path, shortest_open_path, sphere_avoiding_distances
 from osvp_jax.planner.prior import Prior, signed_distance
 from osvp_jax.planner.setcover import CoverResult, greedy_cover, set_cover
@@ -17,9 +16,6 @@ from osvp_jax.planner.visibility import VisibilityConfig, visibility_matrix
 __all__ = [
     "Candidates",
     "CoverResult",
-    "IKConfig",
-    "IKResult",
-    "IKWeights",
     "PlannerConfig",
     "Prior",
     "ViewPlan",
@@ -28,7 +24,6 @@ __all__ = [
     "greedy_cover",
     "held_karp",
     "heuristic_path",
-    "ik",
     "order_plan",
     "ordering",
     "plan_views",

@@ -16,7 +16,7 @@ import scipy.sparse as sp
 
 from kinematics import check_q
 from kinematics.model import Robot
-from osvp_jax.planner import ik
+from osvp_jax import ik
 from osvp_jax.planner.ordering import EXACT_MAX, joint_aware_path, shortest_open_path, sphere_avoiding_distances
 from osvp_jax.planner.prior import Prior
 from osvp_jax.planner.setcover import CoverResult, set_cover

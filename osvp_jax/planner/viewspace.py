@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from kinematics.model import Robot
-from osvp_jax.planner import ik
+from osvp_jax import ik
 from osvp_jax.planner.prior import Prior, signed_distance
 
 SOURCE_SURFACE, SOURCE_SPHERE, SOURCE_INITIAL = 0, 1, 2
