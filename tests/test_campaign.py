@@ -40,8 +40,8 @@ def reference(tmp_path_factory):
 def test_uninterrupted_campaign_records_every_trial(reference):
     out, result = reference
     assert result.complete and result.n_run == len(PLAN) == 18 and result.n_skipped == 0
-    assert [campaign._key(r) for r in result.rows] == PLAN  # seed, object, method order
-    rows = {campaign._key(r): r for r in read_results(out / "results.csv")}
+    assert [campaign.row_key(r) for r in result.rows] == PLAN  # seed, object, method order
+    rows = {campaign.row_key(r): r for r in read_results(out / "results.csv")}
     assert len(rows) == 18
     # (seed 1, ma-scvp) failed as reported: NaN metrics, reason on one line
     for o in OBJECTS:
@@ -67,7 +67,7 @@ def test_interrupted_and_torn_campaign_resumes_to_the_same_results(reference, tm
         run(tmp_path, functools.partial(fake_trial, stop_at=stop))
     rows = read_results(tmp_path / "results.csv")
     # everything before the interrupted trial, in plan order: whole (object, seed) groups
-    assert [campaign._key(r) for r in rows] == PLAN[: PLAN.index(stop)]
+    assert [campaign.row_key(r) for r in rows] == PLAN[: PLAN.index(stop)]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["complete"] is False and summary["n_rows"] == len(rows)
     # a kill in the middle of writing a row leaves a torn last line
@@ -90,8 +90,8 @@ def test_retry_failed_replaces_the_failed_rows(reference, tmp_path):
     result = run(tmp_path, functools.partial(fake_trial, fixed=True), retry_failed=True)
     assert result.n_run == 3 and result.n_skipped == 15  # the three failed trials, rerun
     rows = read_results(tmp_path / "results.csv")
-    assert len(rows) == 18 and len({campaign._key(r) for r in rows}) == 18
-    fixed = {campaign._key(r): r for r in rows}[("b", "dm-osvp", 2)]
+    assert len(rows) == 18 and len({campaign.row_key(r) for r in rows}) == 18
+    fixed = {campaign.row_key(r): r for r in rows}[("b", "dm-osvp", 2)]
     assert fixed["status"] == "ok" and fixed["mde_m"] == metrics_for("b", "dm-osvp", 2)["mde_m"]
     assert not (campaign.trial_dir_for(tmp_path, "b", "dm-osvp", 2) / "error.txt").exists()
     assert result.n_failed == 2  # the reported failures fail again
@@ -104,7 +104,7 @@ def test_a_campaign_recorded_before_a_metric_resumes_with_nan_there(reference, t
     old = [",".join(f for i, f in enumerate(line.split(",")) if i != drop) for line in lines]  # no commas in reasons
     (tmp_path / "results.csv").write_text("\n".join(old) + "\n")
     rows, ref_rows = read_results(tmp_path / "results.csv"), read_results(ref_out / "results.csv")
-    assert [campaign._key(r) for r in rows] == [campaign._key(r) for r in ref_rows]
+    assert [campaign.row_key(r) for r in rows] == [campaign.row_key(r) for r in ref_rows]
     for r, ref in zip(rows, ref_rows):
         assert math.isnan(r["clearance_m"])
         assert all(r[k] == ref[k] or (math.isnan(r[k]) and math.isnan(ref[k])) for k in COLUMNS if k != "clearance_m")
@@ -289,12 +289,12 @@ def test_a_trial_that_kills_its_worker_fails_alone(reference, tmp_path):
     crash = ("a", "dm-osvp", 1)
     result = run(tmp_path, functools.partial(fake_trial, crash_at=crash), workers=2, devices=[])
     assert result.complete
-    rows = {campaign._key(r): r for r in result.rows}
+    rows = {campaign.row_key(r): r for r in result.rows}
     assert rows[crash]["status"] == "failed" and "worker process died" in rows[crash]["reason"]
-    ref = {campaign._key(r): r for r in read_results(ref_out / "results.csv")}
+    ref = {campaign.row_key(r): r for r in read_results(ref_out / "results.csv")}
     for key in PLAN:
         if key != crash:  # the innocent trials in flight beside it were rerun and are unaffected
-            assert campaign._format_line(rows[key]) == campaign._format_line(ref[key])
+            assert campaign.format_line(rows[key]) == campaign.format_line(ref[key])
 
 
 def test_resolve_objects(tmp_path):
@@ -319,9 +319,9 @@ def test_parallel_campaign_interrupted_then_resumed(reference, tmp_path):
     with pytest.raises(KeyboardInterrupt):
         run(tmp_path, functools.partial(fake_trial, stop_at=stop), workers=2, devices=[])
     rows = read_results(tmp_path / "results.csv")
-    assert 0 < len(rows) < len(PLAN) and stop not in {campaign._key(r) for r in rows}
+    assert 0 < len(rows) < len(PLAN) and stop not in {campaign.row_key(r) for r in rows}
     # trials run in plan order, two at a time: all before the stop are done but one that was in flight
-    assert len(set(PLAN[: PLAN.index(stop)]) - {campaign._key(r) for r in rows}) <= 1
+    assert len(set(PLAN[: PLAN.index(stop)]) - {campaign.row_key(r) for r in rows}) <= 1
     result = run(tmp_path, workers=2, devices=[])
     assert result.complete and result.n_skipped == len(rows)
     assert data_lines(tmp_path) == data_lines(ref_out)
@@ -377,7 +377,7 @@ def test_a_campaign_killed_at_random_moments_resumes_to_the_same_results(referen
             kills += 1
         proc.communicate(timeout=60)
         if (out / "results.csv").exists():  # what a kill left: a readable file, no key twice
-            keys = [campaign._key(r) for r in read_results(out / "results.csv")]
+            keys = [campaign.row_key(r) for r in read_results(out / "results.csv")]
             assert len(keys) == len(set(keys)) and set(keys) <= set(PLAN)
     assert kills >= 15, f"only {kills} of 20 runs were killed: the campaign ran faster than assumed"
     last = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=120)

@@ -318,7 +318,7 @@ def _rows(n):
 @given(st.integers(0, 4), st.floats(0.0, 1.0), st.sampled_from(["as written", "reordered", "unknown column"]))
 def test_results_csv_torn_reordered_or_foreign_reads_as_a_prefix_or_a_value_error(tmp_path_factory, n, cut, change):
     rows = _rows(n)
-    text = campaign._header_line() + "".join(campaign._format_line(r) for r in rows)
+    text = campaign.header_line() + "".join(campaign.format_line(r) for r in rows)
     if change != "as written":
         table = list(csv.reader(io.StringIO(text)))
         if change == "reordered":  # the first two columns swapped
@@ -347,9 +347,9 @@ def test_results_csv_torn_reordered_or_foreign_reads_as_a_prefix_or_a_value_erro
 def test_results_csv_quotes_round_trip(tmp_path):
     rows = _rows(3)
     path = tmp_path / "results.csv"
-    campaign._write_rows(path, rows)
+    campaign.write_rows(path, rows)
     assert [r["reason"] for r in campaign.read_results(path)] == [r["reason"] for r in rows]
-    assert io.StringIO(path.read_text()).readline() == campaign._header_line()
+    assert io.StringIO(path.read_text()).readline() == campaign.header_line()
 
 
 # --------------------------------------------------------------------------------------------------
