@@ -35,7 +35,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from osvp_jax import sdf as S
-from osvp_jax.sdf import maps as M
+from osvp_jax.sdf import online as M
 from osvp_jax.sdf import training as T
 from tests import sdf_scenes as sc
 

@@ -299,7 +299,7 @@ class _NoMap:
         self.frames = 0
 
     def update(self, frame):
-        from osvp_jax.sdf.maps import UpdateInfo
+        from osvp_jax.sdf import UpdateInfo
 
         self.frames += 1
         return UpdateInfo._make([False] + [None] * (len(UpdateInfo._fields) - 1))
@@ -461,7 +461,7 @@ class _RevealedSurface:
 
 class _AllUsed(_NoMap):
     def update(self, frame):
-        from osvp_jax.sdf.maps import UpdateInfo
+        from osvp_jax.sdf import UpdateInfo
 
         return UpdateInfo._make([True] + [None] * (len(UpdateInfo._fields) - 1))
 

@@ -40,7 +40,7 @@ from osvp_jax.planner.setcover import set_cover  # noqa: E402
 from osvp_jax.replan import analytic_sdf  # noqa: E402
 from osvp_jax.replan import window as win_ops  # noqa: E402
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, cpu_preset, fit_prior  # noqa: E402
-from osvp_jax.sdf.maps import check_frame  # noqa: E402
+from osvp_jax.sdf.rays import check_frame  # noqa: E402
 from osvp_jax.world.objects import load_mesh_file, normalize_mesh  # noqa: E402
 from tests import sdf_scenes as sc  # noqa: E402
 

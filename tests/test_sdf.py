@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from osvp_jax import sdf as S
-from osvp_jax.sdf import maps as M
 from osvp_jax.sdf import network as N
+from osvp_jax.sdf import online as M
 from osvp_jax.sdf import training as T
 from tests import sdf_scenes as sc
 

@@ -6,24 +6,19 @@ normal queries (Eqs. (3)-(5)), `as_function()` for jitted consumers, a marching-
 voxelization. This stage reads the world only through `osvp_jax.frames.Frame`.
 """
 
-from osvp_jax.sdf.maps import (
-    BadFrameError,
-    MapConfig,
-    OnlineMap,
-    Region,
-    SDFMap,
-    UpdateInfo,
-    cpu_preset,
-    fit_prior,
-    isdf_preset,
-)
+from osvp_jax.sdf.maps import MapConfig, SDFMap, cpu_preset, isdf_preset
 from osvp_jax.sdf.mesh import VoxelGrid, extract_mesh, observed_part, phi_at, voxelize
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, cpu_network, init_params, isdf_network, sdf
+from osvp_jax.sdf.online import OnlineMap, UpdateInfo
+from osvp_jax.sdf.prior import fit_prior, prior_samples
 from osvp_jax.sdf.query import as_function, safe_normalize, sdf_apply, sdf_normals, sdf_values, sdf_values_and_grads
+from osvp_jax.sdf.rays import BadFrameError, FrameRays, check_frame, frame_rays, host_rng
+from osvp_jax.sdf.region import Region
 from osvp_jax.sdf.training import LossParams, SampleConfig
 
 __all__ = [
     "BadFrameError",
+    "FrameRays",
     "LossParams",
     "MapConfig",
     "NetworkConfig",
@@ -35,15 +30,19 @@ __all__ = [
     "UpdateInfo",
     "VoxelGrid",
     "as_function",
+    "check_frame",
     "cpu_network",
     "cpu_preset",
     "extract_mesh",
     "fit_prior",
+    "frame_rays",
+    "host_rng",
     "init_params",
     "isdf_network",
     "isdf_preset",
     "observed_part",
     "phi_at",
+    "prior_samples",
     "safe_normalize",
     "sdf",
     "sdf_apply",
