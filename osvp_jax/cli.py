@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -276,7 +277,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return 2
     try:
         objects = campaign.resolve_objects(args.objects)
-        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        methods = [m.strip() for m in str(args.methods).split(",") if m.strip()]
         if Path(args.objects).is_dir() and (Path(args.objects) / "objects.json").is_file():
             os.environ["OSVP_JAX_OBJECTS"] = str(Path(args.objects).resolve())  # workers inherit it
         trial_fn = functools.partial(experiment.campaign_trial, config=_trial_config(args))
@@ -292,6 +293,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             retry_failed=args.retry_failed,
             compile_cache_dir=_enable_cache("bench", args.compile_cache) or False,
+            valid_methods=list(experiment.METHODS),
+            display=experiment.METHOD_DISPLAY,
         )
     except ValueError as err:
         print(f"osvp-jax bench: {err}", file=sys.stderr)
@@ -302,6 +305,34 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"results in {result.results_csv}"
     )
     return 0
+
+
+def _methods() -> dict:
+    """experiment.METHODS, imported when first needed (a --method to check, a --help to print):
+    experiment imports mujoco, which `osvp-jax replay` must let choose its GL backend first."""
+    from osvp_jax import experiment
+
+    return experiment.METHODS
+
+
+class _MethodNames(Sequence):
+    """The names of experiment.METHODS, in order, read when first used (see `_methods`)."""
+
+    def __getitem__(self, i):
+        return list(_methods())[i]
+
+    def __len__(self) -> int:
+        return len(_methods())
+
+
+class _Lazy:
+    """A text argparse formats (a default, a help's %(name)s) that is fn(), computed when first formatted."""
+
+    def __init__(self, fn: Callable[[], str]):
+        self._fn = fn
+
+    def __str__(self) -> str:
+        return self._fn()
 
 
 def _cache_option(parser: argparse.ArgumentParser, why: str) -> None:
@@ -354,8 +385,6 @@ def build_parser() -> argparse.ArgumentParser:
     _debug_option(robot)
     robot.set_defaults(func=cmd_robot)
 
-    from osvp_jax.campaign import VALID_METHODS as METHODS  # (campaign imports no mujoco: replay picks its GL first)
-
     run = sub.add_parser(
         "run",
         help="inspect one object end to end (Fig. 2) and write metrics, trajectory, meshes and plots",
@@ -375,7 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     what.add_argument("--mesh", metavar="FILE", help="a mesh file (any format trimesh reads), up axis +z, in metres")
     run.add_argument("--size", type=_positive_float, metavar="M", help="scale the object's longest extent to M metres")
-    run.add_argument("--method", choices=METHODS, default="ours", help="view planner (default: ours)")
+    method = run.add_argument("--method", default="ours", help="view planner (default: ours)")
+    method.choices = _MethodNames()  # set after add_argument, which would read them (see `_methods`)
     run.add_argument("--seed", type=_natural, default=0, help="initial view and all randomness (default: 0)")
     run.add_argument("--out", default="osvp_run", metavar="DIR", help="output folder (default: osvp_run)")
     run.add_argument(
@@ -413,12 +443,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="trial i uses seed S + i (default: 0): tune on seeds 0-1, report on 100 and up",
     )
-    bench.add_argument(
+    methods = bench.add_argument(
         "--methods",
-        default=",".join(METHODS[:3]),
-        help=f"comma-separated, of {','.join(METHODS)} (default: {','.join(METHODS[:3])}: Table I's "
-        "main rows; the others are ablations)",
+        default=_Lazy(lambda: ",".join(list(_methods())[:3])),
+        help="comma-separated, of %(all_methods)s (default: %(default)s: Table I's main rows; "
+        "the others are ablations)",
     )
+    methods.all_methods = _Lazy(lambda: ",".join(_methods()))  # for the help's %(all_methods)s
     bench.add_argument("--out", default="osvp_bench", metavar="DIR", help="output folder (default: osvp_bench)")
     bench.add_argument("--workers", type=int, default=1, metavar="N", help="trials run in parallel processes")
     bench.add_argument("--retry-failed", action="store_true", help="rerun the trials recorded as failed")

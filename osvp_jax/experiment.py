@@ -21,11 +21,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from osvp_jax import files, ik, metrics, world
+from osvp_jax import baselines, files, ik, metrics, world
 from osvp_jax.campaign import METRIC_KEYS
-from osvp_jax.campaign import VALID_METHODS as METHODS
 from osvp_jax.frames import Frame, Intrinsics
-from osvp_jax.pipeline import PerceptionError, PipelineConfig, PipelineResult, PlanningError, plan_ours, run_pipeline
+from osvp_jax.pipeline import (
+    ExecutionConfig,
+    OnlineViewsConfig,
+    PerceptionError,
+    PipelineConfig,
+    PipelineResult,
+    PlanningError,
+    plan_ours,
+    run_pipeline,
+)
 from osvp_jax.planner import Prior
 from osvp_jax.planner.viewspace import ViewSpaceConfig, look_at_rotation, robot_collision_free
 
@@ -61,34 +69,63 @@ class TrialOutcome:
         return {"status": self.status, "reason": self.reason, **self.metrics}
 
 
-def method_setup(method: str, config: PipelineConfig) -> tuple[Callable, bool, PipelineConfig]:
-    """(plan_fn, replan, pipeline config) of a method of METHODS: ours replans over a horizon; the
-    baselines plan their views and are joined by straight segments with images at the views alone
-    (their papers), or by our path with video capture (the "-video" ablations); "ours-paper" replans
-    with the paper's sliding window of 20; "ours-no-replan" executes the initial path as planned."""
-    from osvp_jax import baselines
-    from osvp_jax.pipeline import ExecutionConfig, OnlineViewsConfig
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A method of Table I: `name` (in results.csv, `--method`, `--methods`), `display` (the title of
+    its rows in table.md), `plan_fn` (PlanContext -> ViewPlan), whether it `replans` while the robot
+    moves, and what it changes in the trial's pipeline config (`pipeline_config`): `join` and
+    `capture` (None: as configured), `online_views` (on, with the configured settings or the
+    defaults) and `paper_window` (the execution of `ExecutionConfig.paper`, the sliding window of 20)."""
 
-    ex = config.execution
-    rest = {f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"}
-    paper_ex = ExecutionConfig.paper(**rest)
-    table = {
-        "ours": (plan_ours, True, config),
-        "ours-online": (
-            plan_ours,
-            True,
-            dataclasses.replace(config, online_views=config.online_views or OnlineViewsConfig()),
-        ),
-        "ours-paper": (plan_ours, True, dataclasses.replace(config, execution=paper_ex)),
-        "ours-no-replan": (plan_ours, False, config),
-        "dm-osvp": (baselines.plan_dm_osvp, False, dataclasses.replace(config, join="straight", capture="views")),
-        "ma-scvp": (baselines.plan_ma_scvp, False, dataclasses.replace(config, join="straight", capture="views")),
-        "dm-osvp-video": (baselines.plan_dm_osvp, False, config),
-        "ma-scvp-video": (baselines.plan_ma_scvp, False, config),
-    }
-    if method not in table:
+    name: str
+    display: str
+    plan_fn: Callable
+    replans: bool
+    join: str | None = None
+    capture: str | None = None
+    online_views: bool = False
+    paper_window: bool = False
+
+    def pipeline_config(self, config: PipelineConfig) -> PipelineConfig:
+        """The pipeline config this method runs with, from the trial's."""
+        if self.online_views:
+            config = dataclasses.replace(config, online_views=config.online_views or OnlineViewsConfig())
+        if self.paper_window:
+            ex = config.execution
+            rest = {f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"}
+            config = dataclasses.replace(config, execution=ExecutionConfig.paper(**rest))
+        changes = {k: v for k, v in (("join", self.join), ("capture", self.capture)) if v is not None}
+        return dataclasses.replace(config, **changes) if changes else config
+
+
+#: The methods by name, in Table I's order: ours and the two baselines (as their papers describe them:
+#: straight paths, images at the views), then the ablations: ours learning online views, the paper's
+#: sliding window of 20, our initial path executed as planned, and the baselines joined by our SLERP
+#: path with video capture. The first three are Table I's main rows (`osvp-jax bench`'s default).
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("ours", "Ours", plan_ours, replans=True),
+        Method("dm-osvp", "DM-OSVP", baselines.plan_dm_osvp, replans=False, join="straight", capture="views"),
+        Method("ma-scvp", "MA-SCVP", baselines.plan_ma_scvp, replans=False, join="straight", capture="views"),
+        Method("ours-online", "Ours + online views", plan_ours, replans=True, online_views=True),
+        Method("ours-paper", "Ours, paper's window (20)", plan_ours, replans=True, paper_window=True),
+        Method("ours-no-replan", "Ours without replanning", plan_ours, replans=False),
+        Method("dm-osvp-video", "DM-OSVP, our path and video", baselines.plan_dm_osvp, replans=False),
+        Method("ma-scvp-video", "MA-SCVP, our path and video", baselines.plan_ma_scvp, replans=False),
+    )
+}
+#: Each method's title in table.md (`display` of `osvp_jax.campaign.format_table`), in METHODS' order.
+METHOD_DISPLAY: dict[str, str] = {name: m.display for name, m in METHODS.items()}
+
+
+def method_setup(method: str, config: PipelineConfig) -> tuple[Callable, bool, PipelineConfig]:
+    """(plan_fn, replan, pipeline config) of a method of METHODS (see `Method`) for the trial's
+    pipeline config; ValueError for an unknown method."""
+    if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {list(METHODS)}")
-    return table[method]
+    m = METHODS[method]
+    return m.plan_fn, m.replans, m.pipeline_config(config)
 
 
 def initial_configuration(scene, robot, seed: int, config: TrialConfig, n_draws: int = 32) -> np.ndarray:
@@ -259,7 +296,7 @@ def remeasure_campaign(out_dir, config: TrialConfig = TrialConfig(), progress: b
         robot, gt = scenes[r["object"]]
         q, T, _ = poses_along(robot, np.load(file)["q"], config.pipeline.execution)
         r.update(path_metrics(q, T, robot, gt, float(r["d_star_m"])))
-    campaign.rewrite_results(out, rows)
+    campaign.rewrite_results(out, rows, display=METHOD_DISPLAY)
     return rows
 
 
@@ -410,6 +447,8 @@ def write_plots(out: Path, result: PipelineResult, robot, gt, config: TrialConfi
 
 __all__ = [
     "METHODS",
+    "METHOD_DISPLAY",
+    "Method",
     "METRIC_KEYS",
     "SimulatedCamera",
     "method_setup",

@@ -17,6 +17,7 @@ from tests.campaign_fakes import fake_trial, metrics_for
 from tests.conftest import shared_path
 
 OBJECTS, METHODS, TRIALS = ["a", "b"], ["ours", "dm-osvp", "ma-scvp"], 3
+DISPLAY = {"ours": "Ours", "dm-osvp": "DM-OSVP", "ma-scvp": "MA-SCVP"}  # titles of the methods' rows
 PLAN = [(o, m, s) for s in range(TRIALS) for o in OBJECTS for m in METHODS]
 
 
@@ -133,7 +134,7 @@ def test_the_table_counts_trials_in_contact():
         for s, c in enumerate([-0.004, 0.02, math.nan, -0.0])
     ]
     rows.append({**rows[0], "seed": 9, "status": "failed", "clearance_m": -1.0})
-    table = format_table(rows)
+    table = format_table(rows, display=DISPLAY)
     assert _cell(table, "All objects", "Ours", 1) == "4 / 1"
     body = table.split("## All objects\n")[1].splitlines()
     h = next(i for i, line in enumerate(body) if "in contact" in line)  # the further metrics' table
@@ -172,7 +173,7 @@ def test_the_reliability_section_counts_failures_contacts_violations_and_rejecte
         row(6, "failed", "boom"),
     ]
     rows.append({**row(7), "method": "dm-osvp"})
-    section = format_table(rows).split("## Reliability (all objects)\n")[1].split("\n## ")[0]
+    section = format_table(rows, display=DISPLAY).split("## Reliability (all objects)\n")[1].split("\n## ")[0]
     assert "| Ours | 7 | 3: 2 × no IK / solution; 1 × boom | 1 | 1 | 2 (3) | 1 |" in section
     assert "| DM-OSVP | 1 | 0 | 0 | 0 | 0 (0) | 0 |" in section
 
@@ -188,16 +189,16 @@ def test_table_matches_an_independent_computation(reference):
     table = (out / "table.md").read_text()
     assert table == format_table(list(result.rows), methods=METHODS, objects=OBJECTS)
     assert "L̄ ± SD [m]" in table and "PDSA ± SD [1/m²]" in table and "CD ± SD [m²]" in table
-    # DM-OSVP, all objects: trial (b, 2) failed, 5 ok
+    # dm-osvp, all objects: trial (b, 2) failed, 5 ok (rows titled by the method's name: no display given)
     ok = [metrics_for(o, "dm-osvp", s) for o in OBJECTS for s in range(TRIALS) if (o, s) != ("b", 2)]
-    assert _cell(table, "All objects", "DM-OSVP", 1) == "5 / 1"
+    assert _cell(table, "All objects", "dm-osvp", 1) == "5 / 1"
     mean, sd = statistics.fmean(m["mde_m"] for m in ok), statistics.stdev(m["mde_m"] for m in ok)
-    got = re.fullmatch(r"(\S+) ± (\S+)", _cell(table, "All objects", "DM-OSVP", 3))
+    got = re.fullmatch(r"(\S+) ± (\S+)", _cell(table, "All objects", "dm-osvp", 3))
     assert float(got[1]) == pytest.approx(mean, rel=1e-3) and float(got[2]) == pytest.approx(sd, rel=1e-3)
-    # MA-SCVP on object a: seeds 0 and 2 ok
+    # ma-scvp on object a: seeds 0 and 2 ok
     vals = [metrics_for("a", "ma-scvp", s)["pdsa_per_m2"] for s in (0, 2)]
-    got = re.fullmatch(r"(\S+) ± (\S+)", _cell(table, "Object: a", "MA-SCVP", 5))
-    assert _cell(table, "Object: a", "MA-SCVP", 1) == "2 / 1"
+    got = re.fullmatch(r"(\S+) ± (\S+)", _cell(table, "Object: a", "ma-scvp", 5))
+    assert _cell(table, "Object: a", "ma-scvp", 1) == "2 / 1"
     assert float(got[1]) == pytest.approx(statistics.fmean(vals), rel=1e-4)
     assert float(got[2]) == pytest.approx(statistics.stdev(vals), rel=1e-4)
     summary = json.loads((out / "summary.json").read_text())
@@ -211,7 +212,9 @@ def test_table_matches_an_independent_computation(reference):
 
 def test_clear_errors(tmp_path):
     with pytest.raises(ValueError, match=r"unknown method.*'osvp'.*valid methods"):
-        run_campaign(["a"], ["ours", "osvp"], 1, tmp_path, fake_trial, progress=False)
+        run_campaign(["a"], ["ours", "osvp"], 1, tmp_path, fake_trial, progress=False, valid_methods=METHODS)
+    with pytest.raises(ValueError, match="methods must be non-empty names"):
+        run_campaign(["a"], ["ours", ""], 1, tmp_path, fake_trial, progress=False)
     with pytest.raises(ValueError, match="trials must be an integer >= 1"):
         run_campaign(["a"], ["ours"], 0, tmp_path, fake_trial, progress=False)
     with pytest.raises(ValueError, match="trials must be an integer >= 1, got 2.5"):
@@ -250,6 +253,25 @@ def test_clear_errors(tmp_path):
     # custom method names are accepted when declared valid
     result = run_campaign(["a"], ["mine"], 1, tmp_path / "mine", _no_metrics, progress=False, valid_methods=["mine"])
     assert result.n_planned == 1
+    # and any name without valid_methods
+    assert run_campaign(["a"], ["theirs"], 1, tmp_path / "any", _no_metrics, progress=False).n_planned == 1
+
+
+def test_display_titles_the_rows_and_orders_the_methods():
+    rows = [
+        {"object": "a", "method": m, "seed": 0, "status": "ok", "reason": "", **metrics_for("a", m, 0)}
+        for m in ("zeta", "ours", "alpha", "dm-osvp")
+    ]
+
+    def titles(table):
+        body = table.split("## All objects\n")[1].strip().split("\n\n")[0].splitlines()[2:]
+        return [line.split(" | ")[0].removeprefix("| ") for line in body]
+
+    assert titles(format_table(rows)) == ["alpha", "dm-osvp", "ours", "zeta"]  # no display: sorted, by name
+    display = {"dm-osvp": "DM-OSVP", "ours": "Ours"}
+    assert titles(format_table(rows, display=display)) == ["DM-OSVP", "Ours", "alpha", "zeta"]
+    assert campaign.summarize(rows, display=display)["methods"] == ["dm-osvp", "ours", "alpha", "zeta"]
+    assert titles(format_table(rows, methods=["zeta", "ours"], display=display)) == ["zeta", "Ours"]
 
 
 def _no_metrics(obj, method, seed, trial_dir):

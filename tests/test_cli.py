@@ -130,3 +130,24 @@ def test_an_unexpected_error_is_one_line_and_debug_shows_it(capsys, monkeypatch)
     assert err == ["osvp-jax robot: RuntimeError: something unexpected (--debug shows the traceback)"]
     with pytest.raises(RuntimeError, match="unexpected"):
         cli.main(["robot", "--debug"])
+
+
+def test_method_choices_come_from_the_experiments_registry_without_importing_it_early():
+    """`--method`/`--methods` list experiment.METHODS, read only when needed: building the parser
+    imports no mujoco (replay must choose the GL backend first)."""
+    code = (
+        "import sys; from osvp_jax import cli; p = cli.build_parser(); p.parse_args(['replay', 'x']); "
+        "print('mujoco' in sys.modules, 'osvp_jax.experiment' in sys.modules)"
+    )
+    import sys
+
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == (
+        "False False\n"
+    )
+    from osvp_jax import experiment
+
+    action = next(
+        a for a in cli.build_parser()._subparsers._group_actions[0].choices["run"]._actions if a.dest == "method"
+    )
+    assert list(action.choices) == list(experiment.METHODS) and "dm-osvp" in action.choices
+    assert experiment.METHOD_DISPLAY["ours-paper"] == "Ours, paper's window (20)"

@@ -44,19 +44,6 @@ METRIC_KEYS = (
 )
 #: The columns of results.csv, in order.
 COLUMNS = ("object", "method", "seed", "status", *METRIC_KEYS, "reason")
-#: The methods of Table I: ours and the two baselines (as their papers describe them: straight paths,
-#: images at the views), then the ablations: the paper's sliding window of 20, our initial path
-#: executed as planned, and the baselines joined by our SLERP path with video capture.
-VALID_METHODS = (
-    "ours",
-    "dm-osvp",
-    "ma-scvp",
-    "ours-online",
-    "ours-paper",
-    "ours-no-replan",
-    "dm-osvp-video",
-    "ma-scvp-video",
-)
 STATUSES = ("ok", "failed")
 
 #: trial_fn(object, method, seed, trial_dir) -> dict (see the package docstring).

@@ -15,7 +15,6 @@ from pathlib import Path
 
 from osvp_jax.campaign.pool import WorkerPool, detect_gpus, execute_trial, trial_dir_for
 from osvp_jax.campaign.results import (
-    VALID_METHODS,
     TrialFn,
     format_line,
     load_for_resume,
@@ -93,7 +92,9 @@ def _check_plan(objects, methods, trials, seeds, valid_methods, workers) -> tupl
         raise ValueError(f"objects has repeated names: {objects}")
     if not methods:
         raise ValueError("methods must name at least one method")
-    unknown = [m for m in methods if m not in valid_methods]
+    if not all(isinstance(m, str) and m.strip() and "\n" not in m for m in methods):
+        raise ValueError(f"methods must be non-empty names, got {methods!r}")
+    unknown = [] if valid_methods is None else [m for m in methods if m not in valid_methods]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; valid methods: {list(valid_methods)}")
     if len(set(methods)) != len(methods):
@@ -144,21 +145,24 @@ def _lock(out_dir: Path):
         yield
 
 
-def rewrite_results(out_dir: str | os.PathLike, rows: Sequence[Mapping], *, methods=None, objects=None) -> Path:
+def rewrite_results(
+    out_dir: str | os.PathLike, rows: Sequence[Mapping], *, methods=None, objects=None, display=None
+) -> Path:
     """Replace out_dir/results.csv with `rows` (today's columns) and write table.md and summary.json
-    from them, under the folder's campaign lock (used to re-measure recorded trials); returns the CSV."""
+    from them (`display`: see `format_table`), under the folder's campaign lock (used to re-measure
+    recorded trials); returns the CSV."""
     out_dir = Path(out_dir)
     with _lock(out_dir):
         csv_path = out_dir / "results.csv"
         write_rows(csv_path, rows)
-        write_table(rows, out_dir / "table.md", methods=methods, objects=objects)
+        write_table(rows, out_dir / "table.md", methods=methods, objects=objects, display=display)
         old = out_dir / "summary.json"
         keep = {
             k: v
             for k, v in (json.loads(old.read_text()) if old.exists() else {}).items()
             if k in ("n_planned", "complete")
         }
-        write_summary(rows, old, methods=methods, objects=objects, extra=keep)
+        write_summary(rows, old, methods=methods, objects=objects, display=display, extra=keep)
     return csv_path
 
 
@@ -173,7 +177,8 @@ def run_campaign(
     workers: int = 1,
     progress: bool = True,
     retry_failed: bool = False,
-    valid_methods: Sequence[str] = VALID_METHODS,
+    valid_methods: Sequence[str] | None = None,
+    display: Mapping[str, str] | None = None,
     devices: Sequence[str | int] | None = None,
     compile_cache_dir: str | os.PathLike | None | bool = None,
 ) -> CampaignResult:
@@ -181,7 +186,7 @@ def run_campaign(
 
     Args:
       objects: object names (or mesh paths) handed to trial_fn; see `resolve_objects`.
-      methods: names among `valid_methods` (Table I's "ours", "dm-osvp", "ma-scvp" by default).
+      methods: method names handed to trial_fn; with `valid_methods`, names among those.
       trials: trials per object and method; trial i uses seeds[i] (default seed i), the same seed
         for every method, so the methods start from the same initial view (paired).
       out_dir: the campaign's folder (created); an existing results.csv there is resumed.
@@ -196,6 +201,8 @@ def run_campaign(
         [] for no pinning.
       compile_cache_dir: the workers' shared persistent JAX compilation cache; None:
         out_dir/.jax_cache; False: none. Not applied when workers == 1.
+      valid_methods: the method names a campaign may run (None: any name); others are a ValueError.
+      display: table.md's title of a method's rows (default: its name); see `format_table`.
 
     The work runs in the order seed, object, method, so an interrupted campaign leaves whole
     (object, seed) groups, every object with (nearly) the same initial views. Returns a
@@ -204,7 +211,8 @@ def run_campaign(
     KeyboardInterrupt (and other BaseExceptions) stop the campaign after writing the table of what
     is done; the rows of finished trials are kept.
     """
-    objects, methods, seeds, workers = _check_plan(objects, methods, trials, seeds, tuple(valid_methods), workers)
+    valid = None if valid_methods is None else tuple(valid_methods)
+    objects, methods, seeds, workers = _check_plan(objects, methods, trials, seeds, valid, workers)
     if workers > 1:
         try:
             pickle.dumps(trial_fn)
@@ -234,12 +242,13 @@ def run_campaign(
 
         def finish(extra_complete: bool) -> list[dict]:
             plan_rows = sorted((r for k, r in done.items() if k in order), key=lambda r: order[row_key(r)])
-            write_table(plan_rows, table_path, methods=methods, objects=objects)
+            write_table(plan_rows, table_path, methods=methods, objects=objects, display=display)
             write_summary(
                 plan_rows,
                 summary_path,
                 methods=methods,
                 objects=objects,
+                display=display,
                 extra={"n_planned": len(plan), "complete": extra_complete and len(plan_rows) == len(plan)},
             )
             return plan_rows

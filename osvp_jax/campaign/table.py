@@ -10,18 +10,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 from osvp_jax import files
-from osvp_jax.campaign.results import METRIC_KEYS, VALID_METHODS
+from osvp_jax.campaign.results import METRIC_KEYS
 
-_DISPLAY = {
-    "ours": "Ours",
-    "ours-online": "Ours + online views",
-    "dm-osvp": "DM-OSVP",
-    "ma-scvp": "MA-SCVP",
-    "ours-paper": "Ours, paper's window (20)",
-    "ours-no-replan": "Ours without replanning",
-    "dm-osvp-video": "DM-OSVP, our path and video",
-    "ma-scvp-video": "MA-SCVP, our path and video",
-}
 # Table I's columns (the paper prints CD's unit as m^-2; CD as defined is a mean squared distance, m^2).
 _TABLE_I = (
     ("path_length_m", "L̄ ± SD [m]"),
@@ -59,11 +49,12 @@ def _float(value) -> float:
 # Table I and the summary (pure functions of the rows)
 
 
-def _orders(rows: Sequence[Mapping], methods, objects) -> tuple[list[str], list[str]]:
+def _orders(rows: Sequence[Mapping], methods, objects, display) -> tuple[list[str], list[str]]:
     present_m = {r["method"] for r in rows}
     present_o = {r["object"] for r in rows}
     if methods is None:
-        methods = [m for m in VALID_METHODS if m in present_m] + sorted(present_m - set(VALID_METHODS))
+        known = list(display or {})
+        methods = [m for m in known if m in present_m] + sorted(present_m - set(known))
     if objects is None:
         objects = sorted(present_o)
     return list(methods), list(objects)
@@ -116,14 +107,18 @@ def _share(values) -> str:
 
 
 def summarize(
-    rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None
+    rows: Sequence[Mapping],
+    *,
+    methods: Sequence[str] | None = None,
+    objects: Sequence[str] | None = None,
+    display: Mapping[str, str] | None = None,
 ) -> dict:
     """Per method, over the ok trials of all objects pooled ("overall") and of each object: n_ok,
     n_failed, and mean, SD (sample, ddof=1; None for fewer than 2) and n of every metric (non-finite
     values left out), n_contact (ok trials with clearance_m < 0), and the failure reasons and their
-    counts. Orders: `methods` (default: Table I's, then the others sorted) and `objects` (default
-    sorted); groups without rows are left out."""
-    methods, objects = _orders(rows, methods, objects)
+    counts. Orders: `methods` (default: the methods of `display` in its order, then the others
+    sorted) and `objects` (default sorted); groups without rows are left out."""
+    methods, objects = _orders(rows, methods, objects, display)
     out = {"methods": methods, "objects": objects, "n_rows": len(rows), "overall": {}, "per_object": {}}
     for m in methods:
         if any(r["method"] == m for r in rows):
@@ -146,25 +141,31 @@ def _cell(stat: dict) -> str:
     return f"{_fmt(stat['mean'])} ± {_fmt(stat['sd'])}"
 
 
-def _markdown(groups: Mapping[str, dict], columns) -> list[str]:
+def _markdown(groups: Mapping[str, dict], columns, display: Mapping[str, str]) -> list[str]:
     head = ["Method", "n ok / failed", *(title for _, title in columns)]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 2 + ["---:"] * len(columns)) + "|"]
     for m, g in groups.items():
-        cells = [_DISPLAY.get(m, m), f"{g['n_ok']} / {g['n_failed']}"]
+        cells = [display.get(m, m), f"{g['n_ok']} / {g['n_failed']}"]
         cells += [str(g[k]) if k in g else _cell(g["metrics"][k]) for k, _ in columns]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
 def format_table(
-    rows: Sequence[Mapping], *, methods: Sequence[str] | None = None, objects: Sequence[str] | None = None
+    rows: Sequence[Mapping],
+    *,
+    methods: Sequence[str] | None = None,
+    objects: Sequence[str] | None = None,
+    display: Mapping[str, str] | None = None,
 ) -> str:
     """Table I of the paper as Markdown: rows = methods, columns = L [m], MDE [m], MOE, PDSA [1/m²],
     CD [m²], each "mean ± SD" over the ok trials (SD sample, "–" for fewer than 2), with the counts
     of ok and failed trials; then the further metrics (CD as a distance, coverage, the robot's clearance
     from the object and how many trials touched it, views, timings, d*);
-    for all objects pooled, then per object. A pure function of the rows (see `summarize`)."""
-    s = summarize(rows, methods=methods, objects=objects)
+    for all objects pooled, then per object. A pure function of the rows (see `summarize`). `display`:
+    the title of a method's rows (default: its name); its order is the default order of the methods."""
+    display = dict(display or {})
+    s = summarize(rows, methods=methods, objects=objects, display=display)
     out = ["# Table I: comparison of the methods", ""]
     out.append(f"{s['n_rows']} trials; mean ± SD over the ok trials (SD with ddof=1; – where undefined).")
     out.append("L: path length; MDE/MOE: mean distance/orientation error (Eqs. 3, 5); PDSA: surface rays per m²;")
@@ -174,15 +175,15 @@ def format_table(
         if not groups:
             continue
         out += ["", f"## {title}", ""]
-        out += _markdown(groups, _TABLE_I)
+        out += _markdown(groups, _TABLE_I, display)
         out += [""]
-        out += _markdown(groups, _FURTHER)
+        out += _markdown(groups, _FURTHER, display)
         if i == 0:
-            out += ["", "## Reliability (all objects)", ""] + _reliability(groups)
+            out += ["", "## Reliability (all objects)", ""] + _reliability(groups, display)
     return "\n".join(out) + "\n"
 
 
-def _reliability(groups: Mapping[str, dict]) -> list[str]:
+def _reliability(groups: Mapping[str, dict], display: Mapping[str, str]) -> list[str]:
     """Per method: trials, failures by reason, and the ok trials in contact, with a joint-limit
     violation, with a chunk rejected by the pre-execution check (and how many chunks), or whose
     robot stopped before the path's end."""
@@ -194,7 +195,7 @@ def _reliability(groups: Mapping[str, dict]) -> list[str]:
     for m, g in groups.items():
         reasons = "; ".join(f"{n} × {reason or 'no reason given'}" for reason, n in g["failure_reasons"].items())
         cells = [
-            _DISPLAY.get(m, m),
+            display.get(m, m),
             str(g["n_ok"] + g["n_failed"]),
             f"{g['n_failed']}" + (f": {reasons}" if reasons else ""),
             str(g["n_contact"]),
@@ -206,17 +207,19 @@ def _reliability(groups: Mapping[str, dict]) -> list[str]:
     return lines
 
 
-def write_table(rows: Sequence[Mapping], path: str | os.PathLike, *, methods=None, objects=None) -> Path:
+def write_table(rows: Sequence[Mapping], path: str | os.PathLike, *, methods=None, objects=None, display=None) -> Path:
     """Write `format_table(rows)` to `path` (atomically); return the path."""
     path = Path(path)
-    files.write_text(path, format_table(rows, methods=methods, objects=objects))
+    files.write_text(path, format_table(rows, methods=methods, objects=objects, display=display))
     return path
 
 
-def write_summary(rows: Sequence[Mapping], path: str | os.PathLike, *, methods=None, objects=None, extra=None) -> Path:
+def write_summary(
+    rows: Sequence[Mapping], path: str | os.PathLike, *, methods=None, objects=None, display=None, extra=None
+) -> Path:
     """Write `summarize(rows)` (plus `extra` entries) as JSON to `path`; return the path."""
     path = Path(path)
-    data = summarize(rows, methods=methods, objects=objects)
+    data = summarize(rows, methods=methods, objects=objects, display=display)
     data.update(extra or {})
     files.write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
     return path
