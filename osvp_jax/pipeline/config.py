@@ -20,7 +20,7 @@ class PerceptionConfig:
     above_table: float = 0.004  # [m] points closer to the table are table
     self_margin: float = 0.01  # [m] points within a robot sphere + this are the robot itself
     cluster_radius: float = 0.015  # [m] neighbours closer than this belong to one cluster
-    region_margin: float = 0.04  # [m] added around the object's estimated box (the online map's region)
+    map_region_margin: float = 0.04  # [m] the online map's region: around the object's estimated box
     max_extent: float = 0.45  # [m] visible points spanning more than this are an error (not an object on the table)
     observed_voxel: float = 0.008  # [m] observed points are kept one per voxel of this size
 

@@ -98,7 +98,7 @@ def mirrored_points(points: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
 
 def object_region(points: np.ndarray, T_world_cam: np.ndarray, config: PerceptionConfig) -> Region:
     """An axis-aligned box around the object seen from one view: the visible points and their mirror
-    image (`mirrored_points`), down to the table, plus `region_margin`. PerceptionError if the visible
+    image (`mirrored_points`), down to the table, plus `map_region_margin`. PerceptionError if the visible
     points alone span more than `max_extent` (the mirror doubles the depth of an object seen end-on,
     a 20 cm banana or scissors pointing at the camera, so it does not count)."""
     seen = np.ptp(points, axis=0)
@@ -109,8 +109,8 @@ def object_region(points: np.ndarray, T_world_cam: np.ndarray, config: Perceptio
             f"{config.max_extent} m: this is not an object on the table (or the table height is wrong)"
         )
     allp = np.concatenate([points, mirrored_points(points, T_world_cam)])
-    lo = allp.min(0) - config.region_margin
-    hi = allp.max(0) + config.region_margin
+    lo = allp.min(0) - config.map_region_margin
+    hi = allp.max(0) + config.map_region_margin
     lo[2] = config.table_height + config.above_table / 2  # the table is not the object
     return Region(tuple((lo + hi) / 2), tuple((hi - lo) / 2))
 

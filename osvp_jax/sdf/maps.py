@@ -52,7 +52,7 @@ class MapConfig:
     grad_weight: float = 0.02
     surface_sigma: float = 0.1
     behind: float = 0.1
-    region_margin: float = 0.03  # prior: around the visible + mirrored points [m]
+    prior_region_margin: float = 0.03  # [m] the prior's region: around the visible and mirrored points
     min_thickness: float = 0.02  # prior: least assumed depth of the object behind a visible point [m]
     invalid_is_free: bool = True  # prior: pixels without depth look through free space
 

@@ -7,7 +7,7 @@ How the prior closes the shape behind the visible surface (one frame sees only t
 1. *Object region.* phi = max(network, box SDF of the region): outside the region box phi > 0
    (free space), so the zero level set is bounded and marching cubes over a grid that covers the
    region returns a closed mesh. By default the region is the bounding box of the visible points
-   and their mirror images (below), plus `region_margin`.
+   and their mirror images (below), plus `prior_region_margin`.
 2. *Closing prior (mirror symmetry).* Each visible point p_i is mirrored through the plane
    perpendicular to the mean viewing direction a at the depth of the farthest visible point
    (t_max): the assumed back surface lies 2 (t_max - t_i) behind p_i along a (at least

@@ -108,7 +108,7 @@ def frame_rays(
         back[is_obj] = D[is_obj] + thick / np.maximum(d[is_obj] @ a, 0.2)
         back_pts = o[is_obj] + back[is_obj, None] * d[is_obj]
     if region is None:
-        region = Region.from_points(np.concatenate([p[is_obj], back_pts]), config.region_margin)
+        region = Region.from_points(np.concatenate([p[is_obj], back_pts]), config.prior_region_margin)
         is_obj = region.contains(p, 1e-6)
     t0, t1 = _ray_box(o, d, region.lo, region.hi)
     keep = np.flatnonzero((t1 > t0) & (t0 < D))
