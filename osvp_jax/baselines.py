@@ -59,6 +59,14 @@ def _planner_config(ctx: PlanContext):
     return dataclasses.replace(ctx.config.planner, joint_weight=None, obstacle_radius=radius)
 
 
+def _ordered(ctx: PlanContext, cands, A, cover, timings: dict, messages: list, first=(0,)) -> ViewPlan:
+    """`order_plan` of the cover's views from `first` on (a greedy or time-limited cover is a fallback)."""
+    fallback = cover.status in ("time_limit", "greedy")
+    return order_plan(
+        cands, A, cover.selected, cover, ctx.prior, _planner_config(ctx), timings, messages, fallback, first
+    )
+
+
 def _sphere_candidates(ctx: PlanContext, n_views: int, radius: float):
     vs = dataclasses.replace(
         ctx.config.planner_config().view_space,
@@ -95,17 +103,7 @@ def plan_dm_osvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
         messages.append(f"set cover ({cover.status}): {cover.message}")
     timings["set_cover"] = time.perf_counter() - t0
     messages.append(f"dm-osvp: {len(cands) - 1} of {config.dm_views} hemisphere views reachable at r = {radius:.3f} m")
-    return order_plan(
-        cands,
-        A,
-        cover.selected,
-        cover,
-        ctx.prior,
-        _planner_config(ctx),
-        timings,
-        messages,
-        cover.status in ("time_limit", "greedy"),
-    )
+    return _ordered(ctx, cands, A, cover, timings, messages)
 
 
 def unobserved_points(prior_points: np.ndarray, observed: np.ndarray, tol: float) -> np.ndarray:
@@ -157,18 +155,7 @@ def plan_ma_scvp(ctx: PlanContext, config: BaselineConfig = BaselineConfig()) ->
         f"ma-scvp: {len(cands) - 1} of {config.ma_views} hemisphere views reachable at r = {radius:.3f} m; "
         f"next-best view {nbv} sees {gain[nbv]} unobserved prior points"
     )
-    return order_plan(
-        cands,
-        A,
-        cover.selected,
-        cover,
-        ctx.prior,
-        _planner_config(ctx),
-        timings,
-        messages,
-        cover.status in ("time_limit", "greedy"),
-        first=(0, nbv),
-    )
+    return _ordered(ctx, cands, A, cover, timings, messages, first=(0, nbv))
 
 
 __all__ = ["BaselineConfig", "clipped_radius", "plan_dm_osvp", "plan_ma_scvp", "unobserved_points"]

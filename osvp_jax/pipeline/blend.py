@@ -29,6 +29,11 @@ from scipy.spatial import cKDTree
 FAR = 1e3  # [m] where padding points sit
 
 
+def _real(points: np.ndarray) -> np.ndarray:
+    """(P,) bool: the points (P, 3) that are not padding (padding sits at FAR)."""
+    return np.abs(points).max(axis=1) < FAR / 2 if len(points) else np.zeros(0, bool)
+
+
 def _surface_phi(points_c, points_sq, normals, normal_offsets, center, tau, lo, hi, max_depth, x):
     """phi of the module docstring at x (N, 3), from the points relative to `center` (P, 3), their
     squared norms (P,), the normals (P, 3) and n_j . (s_j - center) (P,): the (N, P) distances come
@@ -62,7 +67,7 @@ def surface_sdf(points, normals, tau: float = 0.005, box=None) -> Partial:
     if not tau > 0:
         raise ValueError(f"tau must be > 0 m, got {tau}")
     lo, hi = (np.full(3, -np.inf), np.full(3, np.inf)) if box is None else (np.asarray(b, np.float64) for b in box)
-    real = np.abs(pts).max(axis=1) < FAR / 2 if len(pts) else np.zeros(0, bool)
+    real = _real(pts)
     center = (
         0.5 * (lo + hi)
         if np.all(np.isfinite(lo) & np.isfinite(hi))
@@ -97,7 +102,7 @@ def surface_box(points: np.ndarray, lo, hi, margin: float = 0.01) -> tuple[np.nd
     object, behind a thin part whose normals face away, would otherwise count as deep inside."""
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
-    real = pts[np.abs(pts).max(axis=1) < FAR / 2]
+    real = pts[_real(pts)]
     if not len(real):
         return lo, hi
     return np.clip(real.min(axis=0) - margin, lo, hi), np.clip(real.max(axis=0) + margin, lo, hi)
