@@ -167,7 +167,7 @@ def profile_updates(cfg: S.MapConfig, frames, shape) -> dict:
     """
     region = S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
     om = S.OnlineMap(region, cfg, jax.random.key(1))
-    c, rng, no_steps = om.config, np.random.default_rng(0), M._schedule(cfg, 0)
+    c, rng, no_steps = om.config, np.random.default_rng(0), M.update_schedule(cfg, 0)
     ms: dict = {k: [] for k in ("frame_rays", "update_no_steps", "keyframe_test", "train_call", "update", "step")}
     for i, f in enumerate(frames):
         t0 = time.perf_counter()

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from osvp_jax import numerics
 from osvp_jax import sdf as S
 from osvp_jax.sdf import network as N
 from osvp_jax.sdf import online as M
@@ -198,7 +199,7 @@ def test_normals_are_safe_where_gradient_vanishes(x64):
     dn = jax.jacfwd(lambda y: S.sdf_normals(cfg, flat, y[None])[0])(x[0])
     assert np.all(np.isfinite(np.asarray(dn)))
     v = jnp.array([[3.0, 4.0, 0.0], [0.0, 0.0, 0.0]])
-    np.testing.assert_allclose(np.asarray(S.safe_normalize(v)), [[0.6, 0.8, 0], [0, 0, 0]])
+    np.testing.assert_allclose(np.asarray(numerics.safe_normalize(v)), [[0.6, 0.8, 0], [0, 0, 0]])
 
 
 def test_same_key_same_parameters_and_different_key_differs():

@@ -32,7 +32,7 @@ from jax.custom_derivatives import SymbolicZero
 from kinematics import fk
 from kinematics.model import Robot
 from osvp_jax.losses import GrooveParams, SwampParams, groove, soft_exp, swamp
-from osvp_jax.numerics import safe_norm
+from osvp_jax.numerics import safe_norm, safe_normalize
 
 N_NEIGHBOURS = 2  # fixed waypoints on each side of the window that enter the finite differences
 
@@ -142,13 +142,6 @@ class Context(NamedTuple):
 
 
 Term = Callable[[Window, Context], jax.Array]
-
-
-def safe_normalize(v: jax.Array) -> jax.Array:
-    """v / ||v|| along the last axis, 0 where v = 0, NaN-free gradient (double-where)."""
-    sq = jnp.sum(jnp.square(v), axis=-1, keepdims=True)
-    ok = sq > jnp.finfo(v.dtype).tiny
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 # ---- per-waypoint geometry -------------------------------------------------------------------------
@@ -398,7 +391,6 @@ __all__ = [
     "joint_limits",
     "named_energy",
     "orientation",
-    "safe_normalize",
     "sdf_query",
     "sdf_value_and_grad",
     "table",

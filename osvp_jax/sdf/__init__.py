@@ -11,7 +11,7 @@ from osvp_jax.sdf.mesh import VoxelGrid, extract_mesh, observed_part, phi_at, vo
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, cpu_network, init_params, isdf_network, sdf
 from osvp_jax.sdf.online import OnlineMap, UpdateInfo
 from osvp_jax.sdf.prior import fit_prior, prior_samples
-from osvp_jax.sdf.query import as_function, safe_normalize, sdf_apply, sdf_normals, sdf_values, sdf_values_and_grads
+from osvp_jax.sdf.query import as_function, sdf_apply, sdf_normals, sdf_values, sdf_values_and_grads
 from osvp_jax.sdf.rays import BadFrameError, FrameRays, check_frame, frame_rays, host_rng
 from osvp_jax.sdf.region import Region
 from osvp_jax.sdf.training import LossParams, SampleConfig
@@ -43,7 +43,6 @@ __all__ = [
     "observed_part",
     "phi_at",
     "prior_samples",
-    "safe_normalize",
     "sdf",
     "sdf_apply",
     "sdf_normals",

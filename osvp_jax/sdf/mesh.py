@@ -15,6 +15,7 @@ import skimage.measure
 import trimesh
 from scipy.spatial import cKDTree
 
+from osvp_jax import numerics
 from osvp_jax.sdf import query
 
 
@@ -118,5 +119,5 @@ def voxelize(sdf_map, voxel_size: float = 0.005) -> VoxelGrid:
     surf = np.argwhere(occ & free_nb)
     centers = lo + voxel_size * surf
     phi, g = _eval(sdf_map, centers, grads=True)
-    n = np.asarray(query.safe_normalize(jnp.asarray(g)))
+    n = np.asarray(numerics.safe_normalize(jnp.asarray(g), query.NORMAL_MIN_SQ))
     return VoxelGrid(occ, lo, float(voxel_size), surf, centers - phi[:, None] * n, n)

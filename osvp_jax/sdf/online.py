@@ -47,20 +47,20 @@ class UpdateInfo(NamedTuple):
     pending: int = 0  # steps owed after this update (carried over under MapConfig.max_steps_per_update)
 
 
-class _Schedule(NamedTuple):
+class UpdateSchedule(NamedTuple):
     """The keyframe test's and the step schedule's numbers (arrays: changing them never recompiles)."""
 
     steps: jax.Array  # int32 [steps_keyframe, steps_frame, step budget per update, explained test rays needed]
     keyframe_tol: jax.Array  # () relative depth error counted as explained
 
 
-def _schedule(config: MapConfig, budget: int | None) -> _Schedule:
+def update_schedule(config: MapConfig, budget: int | None) -> UpdateSchedule:
     """The config's schedule with `budget` steps per update (None: no budget). The explained test rays
     needed for "no keyframe" are the least count with count / keyframe_rays >= keyframe_fraction."""
     n = config.keyframe_rays
     needed = sum(k / n < config.keyframe_fraction for k in range(n + 1))
     steps = [config.steps_keyframe, config.steps_frame, 2**30 if budget is None else budget, needed]
-    return _Schedule(jnp.asarray(steps, jnp.int32), jnp.asarray(config.keyframe_tol, jnp.float32))
+    return UpdateSchedule(jnp.asarray(steps, jnp.int32), jnp.asarray(config.keyframe_tol, jnp.float32))
 
 
 class _Replay(NamedTuple):
@@ -116,7 +116,7 @@ def _online_update(
     params: SDFParams,
     frame,
     pending,
-    schedule: _Schedule,
+    schedule: UpdateSchedule,
     lp: LossParams,
     img: ProjectionImage,
     *,
@@ -206,7 +206,7 @@ class OnlineMap:
         self._n_keyframes = 0
         self._pending = 0
         self._lp = c.loss_params()
-        self._schedule = _schedule(c, budget)
+        self._schedule = update_schedule(c, budget)
         self._no_image = _dummy_image()
         if warm_up:
             self._warm_up()
@@ -217,7 +217,7 @@ class OnlineMap:
         c = self.config
         fresh = _empty_replay(self.n_slots, c, jax.random.fold_in(self._replay.key, 0))
         frame = np.zeros((c.rays_stored, RAY_COLUMNS), np.float32)
-        jax.block_until_ready(self._device_update(fresh, frame, 0, _schedule(c, 0)))
+        jax.block_until_ready(self._device_update(fresh, frame, 0, update_schedule(c, 0)))
         jax.block_until_ready(self._train_steps(0, self._key))
 
     @property
@@ -247,7 +247,7 @@ class OnlineMap:
         self._pending, self._n_keyframes = int(pending), int(n_kf)
         return UpdateInfo(True, bool(is_kf), int(steps), loss, n_explained / c.keyframe_rays, self._pending)
 
-    def _device_update(self, replay: _Replay, frame: np.ndarray, pending: int, schedule: _Schedule):
+    def _device_update(self, replay: _Replay, frame: np.ndarray, pending: int, schedule: UpdateSchedule):
         c = self.config
         return _online_update(
             replay,

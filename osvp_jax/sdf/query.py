@@ -12,14 +12,10 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from osvp_jax import numerics
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, sdf
 
-
-def safe_normalize(v: jax.Array, eps: float = 1e-12) -> jax.Array:
-    """v / ||v|| along the last axis; 0 (with a zero, finite gradient) where ||v||^2 <= eps (double-where)."""
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = sq > eps
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+NORMAL_MIN_SQ = 1e-12  # an SDF gradient with ||grad||^2 at or below this gives the normal 0 (too flat)
 
 
 def value_and_grad(config: NetworkConfig, params: SDFParams, p_world: jax.Array):
@@ -44,7 +40,7 @@ def sdf_values_and_grads(config: NetworkConfig, params: SDFParams, p_world: jax.
 @functools.partial(jax.jit, static_argnums=0)
 def sdf_normals(config: NetworkConfig, params: SDFParams, p_world: jax.Array) -> jax.Array:
     """n = grad phi / ||grad phi|| (Eq. (4)), zero where grad phi ~ 0 (never NaN); (..., 3)."""
-    return safe_normalize(value_and_grad(config, params, p_world)[1])
+    return numerics.safe_normalize(value_and_grad(config, params, p_world)[1], NORMAL_MIN_SQ)
 
 
 @functools.lru_cache(maxsize=None)
