@@ -411,10 +411,9 @@ def test_a_chunk_in_contact_with_the_map_is_never_executed(robot):
     assert stopped.waypoint_index.max() < len(q) - 1 and least_clearance(stopped) > 0.0  # the path so far, clear
 
 
-def test_a_chunk_failing_only_continuity_runs_as_a_checked_joint_space_move(robot):
-    """A 0.8 rad turn of the wrist between two waypoints, far from any surface: the chunk fails the
-    continuity check (and still does after its safety round), passes every other check, so the robot
-    does not stop but moves through the step in pieces of at most `interpolation_step`."""
+def _wrist_turn(robot, joint_step_bound):
+    """Execute 12 waypoints whose wrist turns 0.8 rad between waypoints 5 and 6, far from any surface,
+    replanned with windows of 10 and the given `ReplanConfig.joint_step_bound`."""
     from osvp_jax.pipeline import ExecutionConfig
     from osvp_jax.pipeline.execute import execute_path
     from osvp_jax.replan import EnergyConfig, ReplanConfig
@@ -425,7 +424,11 @@ def test_a_chunk_failing_only_continuity_runs_as_a_checked_joint_space_move(robo
     pts, nrm = _sphere_points(center, 0.03, 400)
     cfg = ExecutionConfig(
         replan=ReplanConfig(
-            window=10, stride=5, iters_per_window=2, energy=EnergyConfig(sphere_queries=16, normal_gradient=False)
+            window=10,
+            stride=5,
+            iters_per_window=2,
+            joint_step_bound=joint_step_bound,
+            energy=EnergyConfig(sphere_queries=16, normal_gradient=False),
         ),
         safety_rounds=1,
     )
@@ -438,8 +441,27 @@ def test_a_chunk_failing_only_continuity_runs_as_a_checked_joint_space_move(robo
     observed = ObservedPoints(region_map.region, PerceptionConfig())
     ex = execute_path(q, robot, capture, region_map, observed, (pts, nrm), cfg, d_star=0.25, replan=True)
     assert ex.stopped == "" and ex.waypoint_index[-1] == len(q) - 1
+    return ex, cfg
+
+
+def test_a_chunk_failing_only_continuity_runs_as_a_checked_joint_space_move(robot):
+    """Without a joint step bound the replanner keeps the turn: the chunk fails the continuity check
+    (and still does after its safety round), passes every other check, so the robot does not stop but
+    moves through the step in pieces of at most `interpolation_step`."""
+    ex, cfg = _wrist_turn(robot, None)
     assert any("joint-space move" in m for m in ex.messages) and ex.n_chunks_rejected == 1
     assert np.abs(np.diff(ex.q, axis=0)).max() <= cfg.interpolation_step + 1e-9  # the step, in pieces
+
+
+def test_the_joint_step_bound_spreads_a_turn_over_the_waypoints_before_it_is_executed(robot):
+    """With joint_step_bound = 0.1 rad the first replanning of the window spreads the 0.8 rad turn
+    over the waypoints around it: no chunk fails its check, and no step between the executed
+    waypoints exceeds the bound."""
+    ex, _ = _wrist_turn(robot, 0.1)
+    assert ex.n_chunks_rejected == 0 and not any("joint-space move" in m for m in ex.messages)
+    at_waypoints = np.flatnonzero(np.diff(ex.waypoint_index, append=-1) != 0)  # the last pose towards each
+    assert np.abs(np.diff(ex.q[at_waypoints], axis=0)).max() <= 0.1 + 1e-6
+    assert abs(ex.q[-1, 6] - ex.q[0, 6]) > 0.7  # the turn itself is kept
 
 
 class _RevealedSurface:

@@ -630,6 +630,46 @@ def test_window_positions_cover_the_path_and_the_last_one_ends_at_its_end(case):
     assert covered.all()
 
 
+@given(
+    st.integers(0, 2**32 - 1),
+    st.tuples(st.integers(2, 12), st.integers(0, 8)).map(lambda wp: (wp[0], wp[0] + wp[1])),
+    st.booleans(),
+)
+@FUZZ
+def test_bound_steps_bounds_every_step_at_and_within_the_window(seed, w_n, all_active):
+    """window.bound_steps on a random path: rows outside the window and inactive rows never move; with
+    every row active and the two fixed neighbours reachable, no joint steps more than the bound from
+    the row before the window to the row after it; a path already within the bound comes back bit for
+    bit; a second projection changes nothing (a projection)."""
+    w, n = w_n
+    rng = np.random.default_rng(seed)
+    bound = 0.1
+    start = int(rng.integers(0, n - w + 1))
+    q = np.cumsum(rng.normal(0.0, 0.15, (n, 7)), axis=0).astype(np.float32)
+    if start > 0 and start + w < n:  # neighbours within reach: (w + 1) * bound apart at most
+        gap = q[start + w] - q[start - 1]
+        q[start + w :] -= gap - np.clip(gap, -(w + 1) * bound * 0.99, (w + 1) * bound * 0.99)
+    active = np.ones(w, bool) if all_active else rng.random(w) < 0.7
+    out = np.asarray(_bound(jnp.asarray(q), jnp.int32(start), w, jnp.asarray(active), bound))
+    inside = np.zeros(n, bool)
+    inside[start : start + w] = active
+    assert np.array_equal(out[~inside], q[~inside])
+    if all_active:
+        lo, hi = max(start - 1, 0), min(start + w + 1, n)
+        assert np.abs(np.diff(out[lo:hi], axis=0)).max() <= bound + 1e-5
+        again = np.asarray(_bound(jnp.asarray(out), jnp.int32(start), w, jnp.asarray(active), bound))
+        assert np.array_equal(again, out)
+    smooth = (np.cumsum(rng.uniform(-bound, bound, (n, 7)), axis=0) * 0.99).astype(np.float32)
+    assert np.array_equal(
+        np.asarray(_bound(jnp.asarray(smooth), jnp.int32(start), w, jnp.asarray(active), bound)), smooth
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(2, 4))
+def _bound(q, start, w, active, bound):
+    return win_ops.bound_steps(q, start, w, active, bound)
+
+
 @functools.partial(jax.jit, static_argnums=2)
 def _extract_embed(q, start, w):
     """The window at `start` (its rows and valid mask) and its inner rows embedded back (one compilation

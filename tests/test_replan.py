@@ -256,6 +256,8 @@ def test_bad_input_gives_clear_errors(robot, paths, sdf, rp, rpc):
         replan.make_replanner(replan.ReplanConfig(energy=replan.EnergyConfig(sphere_queries=8))).init(q, sdf, robot)
     with pytest.raises(ValueError, match="window must be a positive int"):
         replan.ReplanConfig(window=0)
+    with pytest.raises(ValueError, match="joint_step_bound must be None or > 0 rad"):
+        replan.ReplanConfig(joint_step_bound=0.0)
     # An SDF that turns NaN mid-run: the step is rejected, nothing NaN is written, run() says why.
     state = rp.init(q, sdf, robot)
     stepped, info = rp.step(state, nan_sdf, robot, replan.ReplanParams())

@@ -34,7 +34,11 @@ class ExecutionConfig:
     turned `capture_angle` [rad]. `paper()` is the paper's setting: one sliding window of 20."""
 
     replan: ReplanConfig = ReplanConfig(
-        window=60, stride=10, iters_per_window=20, energy=EnergyConfig(sphere_queries=96, normal_gradient=False)
+        window=60,
+        stride=10,
+        iters_per_window=20,
+        joint_step_bound=0.2,
+        energy=EnergyConfig(sphere_queries=96, normal_gradient=False),
     )
     learning_rate: float = 1e-3  # eta of Eq. (11)
     smoothness_scale: float = 1.0  # multiplies the paper's tension and curvature weights (3.0, 1.5)

@@ -12,8 +12,9 @@ gradient of the total energy (Eq. 7) with respect to the window's waypoints by a
 |e_dist| < eps_pos, replace the orientation part of the gradient by its projection onto the nullspace
 of J_p (Eq. 12, N = I - J_p^+ J_p from kinematics.jacobians on autodiff J_p); feed the gradient,
 embedded in the whole path, to an optax transformation (default: gradient descent, lr = 0.001,
-Eq. 11: q <- q - eta dE/dq); apply the update on the window only, clip to the joint limits. A step
-whose energy, gradient or result is not finite is not applied (the path keeps its last finite values)
+Eq. 11: q <- q - eta dE/dq); apply the update on the window only, clip to the joint limits and,
+with a `joint_step_bound`, project the window onto steps within it between consecutive waypoints.
+A step whose energy, gradient or result is not finite is not applied (the path keeps its last finite values)
 and is counted in `state.n_rejected`. The window then moves on: `iters_per_window` steps at a
 position, positions `stride` apart swept forward along the path, then again from its start.
 `step_batched`/`run_batched` are the same calls `vmap`ped over B trajectories (one compilation).
@@ -50,7 +51,9 @@ class ReplanConfig:
     """Static settings (hashable; changing one recompiles). window: w waypoints optimized per step
     (the paper's 20); stride: waypoints the window moves between positions; iters_per_window: steps
     at one position; nullspace: Eq. (12) on/off; fix_endpoints: keep the path's first and last
-    waypoint (the view poses) fixed; energy: which terms and how many collision spheres are queried
+    waypoint (the view poses) fixed; joint_step_bound [rad]: after each step, the window's waypoints
+    are moved so that no joint steps further between consecutive waypoints (`window.bound_steps`),
+    None: unbounded (the paper); energy: which terms and how many collision spheres are queried
     exactly per waypoint."""
 
     window: int = 20
@@ -58,6 +61,7 @@ class ReplanConfig:
     iters_per_window: int = 50
     nullspace: bool = True
     fix_endpoints: bool = False
+    joint_step_bound: float | None = None
     energy: EnergyConfig = EnergyConfig()
 
     def __post_init__(self):
@@ -65,6 +69,9 @@ class ReplanConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"ReplanConfig.{name} must be a positive int, got {value!r}")
+        b = self.joint_step_bound
+        if b is not None and not (isinstance(b, (int, float)) and b > 0):
+            raise ValueError(f"ReplanConfig.joint_step_bound must be None or > 0 rad, got {b!r}")
         k = self.energy.sphere_queries
         if k is not None and (not isinstance(k, int) or k < 1):
             raise ValueError(f"EnergyConfig.sphere_queries must be None or a positive int, got {k!r}")
@@ -204,6 +211,8 @@ def _make_step(config: ReplanConfig, optimizer: optax.GradientTransformation):
         updates, opt_new = optimizer.update(win_ops.embed(g, start, n_wp), state.opt_state, q)
         mask = win_ops.embed(active.astype(q.dtype), start, n_wp)
         q_new = jnp.clip(q + updates * mask[:, None], robot.lower, robot.upper)
+        if config.joint_step_bound is not None:
+            q_new = win_ops.bound_steps(q_new, start, w, active, config.joint_step_bound)
         finite = finite & jnp.all(jnp.isfinite(q_new))
 
         def keep(new, old):

@@ -50,3 +50,36 @@ def embed(values: jax.Array, start: jax.Array, n_waypoints: int) -> jax.Array:
     """values (w, ...) placed at rows start..start+w of a zero array (n_waypoints, ...)."""
     full = jnp.zeros((n_waypoints,) + values.shape[1:], values.dtype)
     return jax.lax.dynamic_update_slice(full, values, (start,) + (0,) * (values.ndim - 1))
+
+
+def _sweep(anchor: jax.Array, q: jax.Array, active: jax.Array, max_step: float) -> jax.Array:
+    """Walk q (k, n_dof) from `anchor` (n_dof,): each active row is moved, joint by joint, to within
+    max_step [rad] of the row before it (as already moved); inactive rows stay. A row already within
+    the bound is returned bit for bit."""
+
+    def visit(prev, row):
+        q_i, a_i = row
+        d = q_i - prev
+        bounded = jnp.where(a_i & (jnp.abs(d) > max_step), prev + jnp.clip(d, -max_step, max_step), q_i)
+        return bounded, bounded
+
+    _, out = jax.lax.scan(visit, anchor, (q, active))
+    return out
+
+
+def bound_steps(q_path: jax.Array, start: jax.Array, window: int, active: jax.Array, max_step: float) -> jax.Array:
+    """q_path (N, n_dof) with the window's active waypoints (`active` (window,) bool) moved so that no
+    joint steps more than max_step [rad] between consecutive waypoints: a sweep forward from the
+    waypoint before the window, then one backward from the waypoint after it (both fixed; at the
+    path's ends, from the window's first and last waypoint). Where the
+    two fixed neighbours are at most (window + 1) * max_step apart in every joint and all the window's
+    waypoints are active, every step in and at the edges of the window is then within the bound
+    (each backward move stays within the forward sweep's reach of the left neighbour)."""
+    n_wp = q_path.shape[0]
+    padded = jnp.pad(q_path, ((1, 1), (0, 0)), mode="edge")
+    cut = jax.lax.dynamic_slice(padded, (start, 0), (window + 2, q_path.shape[1]))
+    forward = _sweep(cut[0], cut[1:-1], active, max_step)
+    # a window at the path's end has no waypoint after it: the backward sweep starts from its last
+    right = jnp.where(start + window < n_wp, cut[-1], forward[-1])
+    backward = _sweep(right, forward[::-1], active[::-1], max_step)[::-1]
+    return jax.lax.dynamic_update_slice(q_path, backward, (jnp.clip(start, 0, n_wp - window), 0))
