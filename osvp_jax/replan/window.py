@@ -71,10 +71,10 @@ def bound_steps(q_path: jax.Array, start: jax.Array, window: int, active: jax.Ar
     """q_path (N, n_dof) with the window's active waypoints (`active` (window,) bool) moved so that no
     joint steps more than max_step [rad] between consecutive waypoints: a sweep forward from the
     waypoint before the window, then one backward from the waypoint after it (both fixed; at the
-    path's ends, from the window's first and last waypoint). Where the
-    two fixed neighbours are at most (window + 1) * max_step apart in every joint and all the window's
-    waypoints are active, every step in and at the edges of the window is then within the bound
-    (each backward move stays within the forward sweep's reach of the left neighbour)."""
+    path's ends, from the window's first and last waypoint). Where the two fixed neighbours are at
+    most (window + 1) * max_step apart in every joint and all the window's waypoints are active,
+    every step in and at the edges of the window is then within the bound (each backward move stays
+    within the forward sweep's reach of the left neighbour)."""
     n_wp = q_path.shape[0]
     padded = jnp.pad(q_path, ((1, 1), (0, 0)), mode="edge")
     cut = jax.lax.dynamic_slice(padded, (start, 0), (window + 2, q_path.shape[1]))
