@@ -15,8 +15,8 @@ embedded in the whole path, to an optax transformation (default: gradient descen
 Eq. 11: q <- q - eta dE/dq); apply the update on the window only, clip to the joint limits and,
 with a `joint_step_bound`, project the window onto steps within it between consecutive waypoints.
 A step whose energy, gradient or result is not finite is not applied (the path keeps its last
-finite values) and is counted in `state.n_rejected`. The window then moves on: `iters_per_window` steps at a
-position, positions `stride` apart swept forward along the path, then again from its start.
+finite values) and is counted in `state.n_rejected`. The window then moves on: `iters_per_window`
+steps at a position, positions `stride` apart swept forward along the path, then again from its start.
 `step_batched`/`run_batched` are the same calls `vmap`ped over B trajectories (one compilation).
 """
 

@@ -74,12 +74,11 @@ def bound_steps(q_path: jax.Array, start: jax.Array, window: int, active: jax.Ar
     path's ends, from the window's first and last waypoint). Where the two fixed neighbours are at
     most (window + 1) * max_step apart in every joint and all the window's waypoints are active,
     every step in and at the edges of the window is then within the bound (each backward move stays
-    within the forward sweep's reach of the left neighbour)."""
-    n_wp = q_path.shape[0]
-    padded = jnp.pad(q_path, ((1, 1), (0, 0)), mode="edge")
-    cut = jax.lax.dynamic_slice(padded, (start, 0), (window + 2, q_path.shape[1]))
-    forward = _sweep(cut[0], cut[1:-1], active, max_step)
+    within the forward sweep's reach of the left neighbour). 0 <= start <= N - window."""
+    win = extract(q_path, start, window)
+    m = N_NEIGHBOURS
+    forward = _sweep(win.q[m - 1], win.inner, active, max_step)
     # a window at the path's end has no waypoint after it: the backward sweep starts from its last
-    right = jnp.where(start + window < n_wp, cut[-1], forward[-1])
+    right = jnp.where(win.valid[m + window], win.q[m + window], forward[-1])
     backward = _sweep(right, forward[::-1], active[::-1], max_step)[::-1]
-    return jax.lax.dynamic_update_slice(q_path, backward, (jnp.clip(start, 0, n_wp - window), 0))
+    return jax.lax.dynamic_update_slice(q_path, backward, (start, 0))
