@@ -19,11 +19,12 @@ and prices the others at that bound; `bounded-fixed-normal` also holds the norma
 orientation gradient as the paper's chain rule does (J_z^T n, no second derivatives of the SDF);
 `k16-fixed-normal` / `k8-fixed-normal` spend 16 / 8 exact sphere queries; a `-bf16` suffix runs the
 network's hidden matmuls in bfloat16 with float32 accumulation (`NetworkConfig.matmul_dtype`);
-`exact-fixed-normal` is the reference the approximations are compared with; `k8-fixed-normal-no-nullspace`
-(a diagnostic, not the paper's method) leaves out Eq. 12's nullspace projection. Each record of a variant
-with a reference (`REFERENCE`) carries `update_rel_diff`: max |dq - dq_ref| / max |dq_ref| of one step
-from the same state (dq the change of the path), i.e. how much the approximation changes the step.
-Waypoint-updates per second = batch x window / step time.
+`exact-fixed-normal` is the reference the approximations are compared with;
+`k8-fixed-normal-no-nullspace` (a diagnostic, not the paper's method) leaves out Eq. 12's nullspace
+projection; `bounded-fixed-normal-step-bound` adds the executor's joint step bound (0.2 rad,
+`window.bound_steps`). Each record of a variant with a reference (`REFERENCE`) carries `update_rel_diff`:
+max |dq - dq_ref| / max |dq_ref| of one step from the same state (dq the change of the path), i.e. how
+much the approximation changes the step. Waypoint-updates per second = batch x window / step time.
 """
 
 from __future__ import annotations
@@ -71,8 +72,10 @@ VARIANTS = {
     "k16-fixed-normal-bf16": (16, False, "bfloat16"),
     "k8-fixed-normal-bf16": (8, False, "bfloat16"),
     "k8-fixed-normal-no-nullspace": (8, False, None),  # diagnostic: without Eq. 12's projection
+    "bounded-fixed-normal-step-bound": (32, False, None),
 }
 NO_NULLSPACE = {"k8-fixed-normal-no-nullspace"}
+JOINT_STEP_BOUND = {"bounded-fixed-normal-step-bound": 0.2}  # [rad] ReplanConfig.joint_step_bound (the executor's)
 DEFAULT_VARIANTS = "exact,bounded,bounded-fixed-normal,k16-fixed-normal,k8-fixed-normal"
 REFERENCE = {
     name: ("exact" if v[1] else "exact-fixed-normal")
@@ -118,7 +121,12 @@ def device_name() -> str:
 def _setup(robot, sdf, variant, batch):
     k, normal_gradient, _ = VARIANTS[variant]
     energy = replan.EnergyConfig(sphere_queries=k, normal_gradient=normal_gradient)
-    config = replan.ReplanConfig(window=WINDOW, energy=energy, nullspace=variant not in NO_NULLSPACE)
+    config = replan.ReplanConfig(
+        window=WINDOW,
+        energy=energy,
+        nullspace=variant not in NO_NULLSPACE,
+        joint_step_bound=JOINT_STEP_BOUND.get(variant),
+    )
     params = replan.ReplanParams(bound_center=jnp.asarray(OBJECT_CENTER, jnp.float32), bound_radius=OBJECT_RADIUS)
     rp = replan.make_replanner(config)
     q = _paths(robot, batch)
