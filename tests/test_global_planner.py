@@ -442,3 +442,65 @@ def test_straight_segments_go_around_the_sphere_as_the_baselines_edge_cost():
     np.testing.assert_allclose(path.p_world[path.view_index], P, atol=1e-12)
     to_c = (c - path.p_world) / np.linalg.norm(c - path.p_world, axis=1, keepdims=True)
     np.testing.assert_allclose(np.sum(path.R_world_cam[:, :, 2] * to_c, axis=1), 1.0, atol=1e-9)
+
+
+def test_order_plan_prices_the_arcs_out_of_reach():
+    """Six views on a circle: the shortest order walks round it; with the arc between views 2 and 3
+    out of the arm's reach (a stand-in check), the order avoids it, and only arcs of the orders found
+    are checked."""
+    from osvp_jax.planner import order_plan
+    from osvp_jax.planner.viewspace import Candidates
+
+    center = np.array([0.5, 0.0, 0.2])
+    angles = np.deg2rad([0.0, 40.0, 80.0, 120.0, 160.0, 200.0])
+    p = center + 0.3 * np.stack([np.cos(angles), np.sin(angles), np.zeros(6)], axis=1)
+    T = np.tile(np.eye(4), (6, 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = look_at_rotation(p, center), p
+    cands = Candidates(T, np.zeros((6, 7)), np.zeros(6, int), 6)
+    prior = Prior.from_mesh(trimesh.creation.icosphere(subdivisions=1, radius=0.05).apply_translation(center), 50)
+    A = sp.csr_matrix(np.eye(6))
+    config = PlannerConfig(joint_weight=None, obstacle_radius=0.05)
+    checked = []
+
+    def arcs(T_a, T_b, c, q_views, n_samples):
+        assert n_samples == config.reach_samples and q_views.shape == (6, 7)
+        pairs = {frozenset(e) for e in zip(_view_of(T_a, p), _view_of(T_b, p))}
+        checked.extend(pairs)
+        return np.array([float({a, b} == {2, 3}) for a, b in zip(_view_of(T_a, p), _view_of(T_b, p))])
+
+    plain = order_plan(cands, A, np.arange(6), None, prior, config, {}, [], False)
+    np.testing.assert_array_equal(plain.candidate_index, np.arange(6))  # round the circle
+    priced = order_plan(cands, A, np.arange(6), None, prior, config, {}, [], False, arc_misses=arcs)
+    order = priced.candidate_index.tolist()
+    assert {frozenset(e) for e in zip(order[:-1], order[1:])}.isdisjoint({frozenset({2, 3})})
+    assert order[0] == 0 and sorted(order) == list(range(6))
+    assert frozenset({2, 3}) in checked and len(checked) <= 5 * 4  # the orders' arcs only, 4 rounds at most
+    assert not any("reach" in m for m in priced.messages)
+    all_out = order_plan(
+        cands, A, np.arange(6), None, prior, config, {}, [], False, arc_misses=lambda a, b, c, q, n: np.ones(len(a))
+    )
+    assert np.isfinite(all_out.order_cost) and any("leave the arm's reach" in m for m in all_out.messages)
+    with pytest.raises(ValueError, match="reach_samples"):
+        PlannerConfig(reach_samples=-1)
+
+
+def _view_of(T, p):
+    """The index into p (n, 3) of each pose's position (T (P, 4, 4))."""
+    return np.linalg.norm(T[:, None, :3, 3] - p[None], axis=2).argmin(axis=1).tolist()
+
+
+def test_arc_misses_find_the_poses_out_of_reach(robot):
+    """An arc between two of the arm's own camera poses is reached everywhere; one toward a view 2 m
+    from the base is not reached over its far part."""
+    from osvp_jax.path import arc_misses
+
+    q_a = np.asarray(robot.home, np.float64)
+    q_b = q_a + np.array([0.4, -0.2, 0.1, 0.3, 0.0, -0.2, 0.3])
+    T = np.asarray(robot.camera_pose(np.stack([q_a, q_b])), np.float64)
+    far = T[1].copy()
+    far[:3, 3] = [2.0, 0.0, 0.4]
+    center = np.array([0.55, 0.0, 0.1])
+    frac = arc_misses(robot, T[[0, 0]], np.stack([T[1], far]), center, np.stack([q_a, q_b]), n_samples=8)
+    assert frac.shape == (2,) and frac[0] == 0.0 and frac[1] >= 0.5
+    with pytest.raises(ValueError, match="n_samples"):
+        arc_misses(robot, T[:1], T[1:], center, q_a[None], n_samples=0)

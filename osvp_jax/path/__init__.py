@@ -15,10 +15,12 @@ from osvp_jax.path.interpolate import (
     quaternions_wxyz,
 )
 from osvp_jax.path.joint_path import JointPath, JointPathConfig, bridge_jumps, count_jumps, false_runs, solve_joint_path
+from osvp_jax.path.reach import arc_misses
 from osvp_jax.path.straight import around_sphere, avoided_radius, straight_segments
 
 __all__ = [
     "BridgeConfig",
+    "arc_misses",
     "around_sphere",
     "avoided_radius",
     "InterpolationConfig",

@@ -40,7 +40,7 @@ from osvp_jax.frames import Frame
 from osvp_jax.pipeline.config import OnlineViewsConfig, PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints
-from osvp_jax.pipeline.views_path import PlanningError, path_through_views
+from osvp_jax.pipeline.views_path import PlanningError, path_through_views, reach_check
 from osvp_jax.planner import Prior, plan_views
 from osvp_jax.sdf import OnlineMap, phi_at
 
@@ -272,7 +272,9 @@ def add_views(
         q_now = execution.q[-1]
         occluder = mesh if mesh is not None else prior.mesh
         surface = Prior(est.points, est.normals, occluder, prior.center)
-        plan = plan_views(surface, robot, q_now, config.planner_config(), targets=est.targets)
+        plan = plan_views(
+            surface, robot, q_now, config.planner_config(), targets=est.targets, arc_misses=reach_check(robot, config)
+        )
         keep = min(plan.n_views, 1 + online_config.max_views - n_added)
         path, length, stop = None, 0.0, ""
         while keep >= 2:  # the fewest views dropped from the end that fit the remaining path budget

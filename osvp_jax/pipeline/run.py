@@ -33,7 +33,7 @@ from osvp_jax.pipeline.perception import (
     prior_from_map,
     segmented,
 )
-from osvp_jax.pipeline.views_path import PlanningError, path_through_views
+from osvp_jax.pipeline.views_path import PlanningError, path_through_views, reach_check
 from osvp_jax.planner import Prior, ViewPlan, plan_views
 from osvp_jax.sdf import BadFrameError, OnlineMap, Region, SDFMap, fit_prior, observed_part, phi_at
 
@@ -56,8 +56,10 @@ PlanFn = Callable[[PlanContext], ViewPlan]
 
 
 def plan_ours(ctx: PlanContext) -> ViewPlan:
-    """Sec. IV-C: normal-offset and hemisphere candidates at d*, exact set cover, Held-Karp order."""
-    return plan_views(ctx.prior, ctx.robot, ctx.q_start, ctx.config.planner_config())
+    """Sec. IV-C: normal-offset and hemisphere candidates at d*, exact set cover, Held-Karp order
+    (over the views' IK solutions, with the arcs out of the arm's reach priced in)."""
+    check = reach_check(ctx.robot, ctx.config)
+    return plan_views(ctx.prior, ctx.robot, ctx.q_start, ctx.config.planner_config(), arc_misses=check)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

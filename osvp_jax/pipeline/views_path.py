@@ -12,6 +12,7 @@ from kinematics.model import Robot
 from osvp_jax.path import (
     JointPath,
     PosePath,
+    arc_misses,
     avoided_radius,
     bridge_jumps,
     densify,
@@ -35,6 +36,21 @@ def join_views(plan: ViewPlan, prior: Prior, config: PipelineConfig) -> PosePath
         return densify(plan.T_world_cam, plan.center, config.interpolation)
     radius = avoided_radius(prior.surface_points, prior.radius)
     return straight_segments(plan.T_world_cam, plan.center, radius, config.interpolation.spacing)
+
+
+def reach_check(robot: Robot, config: PipelineConfig):
+    """The planner's check of the arm's reach along the arcs between views (`planner.ArcMisses`): the
+    path IK's seeds and settings on the poses `join_views` would interpolate; None for straight joins
+    (the baselines' segments are not these arcs)."""
+    if config.join != "slerp":
+        return None
+
+    def check(T_a, T_b, center, q_views, n_samples):
+        return arc_misses(
+            robot, T_a, T_b, center, q_views, n_samples, config.joint_path, config.interpolation.exact_endpoints
+        )
+
+    return check
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -77,4 +93,4 @@ def path_through_views(
     return ViewsPath(poses, joint_path, q, original, tuple(messages))
 
 
-__all__ = ["PlanningError", "ViewsPath", "join_views", "path_through_views"]
+__all__ = ["PlanningError", "ViewsPath", "join_views", "path_through_views", "reach_check"]

@@ -6,7 +6,14 @@
 """
 
 from osvp_jax.planner import ordering, setcover, viewspace, visibility
-from osvp_jax.planner.global_planner import PlannerConfig, ViewPlan, order_plan, plan_views, with_initial_view
+from osvp_jax.planner.global_planner import (
+    ArcMisses,
+    PlannerConfig,
+    ViewPlan,
+    order_plan,
+    plan_views,
+    with_initial_view,
+)
 from osvp_jax.planner.ordering import held_karp, heuristic_path, shortest_open_path, sphere_avoiding_distances
 from osvp_jax.planner.prior import Prior, signed_distance
 from osvp_jax.planner.setcover import CoverResult, greedy_cover, set_cover
@@ -14,6 +21,7 @@ from osvp_jax.planner.viewspace import Candidates, ViewSpaceConfig, reachable_ca
 from osvp_jax.planner.visibility import VisibilityConfig, visibility_matrix
 
 __all__ = [
+    "ArcMisses",
     "Candidates",
     "CoverResult",
     "PlannerConfig",

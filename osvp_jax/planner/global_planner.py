@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -37,6 +38,20 @@ class PlannerConfig:
     # [m/rad] joint-space distance between consecutive views' IK solutions added to the edge cost, the
     # order and each view's solution chosen together (ordering.joint_aware_path); None: Cartesian only
     joint_weight: float | None = 0.1
+    reach_samples: int = 8  # interior poses per arc checked by the IK for the order (0: no check)
+    reach_penalty: float = 2.0  # [m] added to an arc's edge cost per unit of its poses out of reach
+
+    def __post_init__(self):
+        if not (isinstance(self.reach_samples, int) and self.reach_samples >= 0):
+            raise ValueError(f"PlannerConfig.reach_samples must be an int >= 0, got {self.reach_samples!r}")
+        if not self.reach_penalty >= 0:
+            raise ValueError(f"PlannerConfig.reach_penalty must be >= 0 m, got {self.reach_penalty}")
+
+
+# arc_misses(T_a (P, 4, 4), T_b (P, 4, 4), center (3,), q_views (n, 7), n_samples) -> (P,) fraction of
+# the arcs' sample poses the arm cannot reach (osvp_jax.path.reach.arc_misses with its robot bound)
+ArcMisses = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int], np.ndarray]
+REACH_ROUNDS = 4  # orders re-solved with the arcs found out of reach priced in
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -90,10 +105,12 @@ def plan_views(
     config: PlannerConfig = PlannerConfig(),
     weights: ik.IKWeights | None = None,
     targets: np.ndarray | None = None,
+    arc_misses: ArcMisses | None = None,
 ) -> ViewPlan:
     """Plan V* for the prior M_p, starting at the robot configuration q_start (7,) [rad]. targets
     (bool (N,) over M_p's surface points; None: all): the points to cover; the others still occlude
-    and are kept clear of (the views added online for unobserved surface)."""
+    and are kept clear of (the views added online for unobserved surface). arc_misses: the arm's
+    reach along an arc, priced into the order (see `order_plan`)."""
     check_q(robot, q_start, name="q_start", single=True)  # shape (7,), finite
     q_start = np.asarray(q_start, np.float64)
     if not bool(robot.within_limits(q_start, 1e-6)):
@@ -142,7 +159,7 @@ def plan_views(
             messages.append(f"set cover ({cover.status}): {cover.message}")
     timings["set_cover"] = time.perf_counter() - t0
 
-    return order_plan(cands, A, selected, cover, prior, config, timings, messages, fallback)
+    return order_plan(cands, A, selected, cover, prior, config, timings, messages, fallback, arc_misses=arc_misses)
 
 
 def order_plan(
@@ -156,10 +173,15 @@ def order_plan(
     messages: list,
     fallback: bool,
     first=(0,),
+    arc_misses: ArcMisses | None = None,
 ) -> ViewPlan:
     """Order the selected candidates (indices into `cands`, rows of A) into the shortest open path
     that begins with the candidates `first` in that order (the current view: index 0), and assemble
-    the ViewPlan. Shared by `plan_views` and the baselines."""
+    the ViewPlan. Shared by `plan_views` and the baselines.
+
+    With arc_misses (and config.reach_samples > 0), the arcs of the order found are checked for the
+    arm's reach, each arc's out-of-reach fraction times config.reach_penalty is added to its edge
+    cost, and the order is solved again, until its arcs are all checked (at most REACH_ROUNDS)."""
     t0 = time.perf_counter()
     first = [int(i) for i in first]
     rest = np.setdiff1d(np.asarray(selected, int), first)
@@ -167,13 +189,31 @@ def order_plan(
     radius = config.obstacle_radius if config.obstacle_radius is not None else prior.radius
     D = sphere_avoiding_distances(cands.T_world_cam[selected, :3, 3], prior.center, radius)
     Qs, valid, Ts = cands.solutions()
-    if config.joint_weight is None or Qs.shape[1] == 1:
-        order, cost, exact = shortest_open_path(D, 0, config.exact_max)
-        sol = np.zeros(len(order), int)
-    else:
-        order, sol, cost, exact = joint_aware_path(
-            D, Qs[selected], valid[selected], config.joint_weight, 0, config.exact_max
-        )
+
+    def solve_order(D):
+        if config.joint_weight is None or Qs.shape[1] == 1:
+            order, cost, exact = shortest_open_path(D, 0, config.exact_max)
+            return order, np.zeros(len(order), int), cost, exact
+        return joint_aware_path(D, Qs[selected], valid[selected], config.joint_weight, 0, config.exact_max)
+
+    order, sol, cost, exact = solve_order(D)
+    if arc_misses is not None and config.reach_samples > 0 and len(selected) > 1:
+        T_sel = cands.T_world_cam[selected]
+        missed = np.full(D.shape, np.nan)  # out-of-reach fraction of each arc checked
+        for _ in range(REACH_ROUNDS):
+            edges = np.array([(a, b) for a, b in zip(order[:-1], order[1:]) if np.isnan(missed[a, b])], int)
+            if not len(edges):
+                break
+            a, b = edges[:, 0], edges[:, 1]
+            frac = arc_misses(T_sel[a], T_sel[b], prior.center, Qs[selected, 0], config.reach_samples)
+            missed[a, b] = missed[b, a] = frac
+            order, sol, cost, exact = solve_order(D + config.reach_penalty * np.nan_to_num(missed))
+        along = missed[order[:-1], order[1:]]
+        if np.nansum(along) > 0:
+            messages.append(
+                f"{int((along > 0).sum())} of {len(order) - 1} arcs between the views leave the arm's reach "
+                f"at some of their {config.reach_samples} poses checked (no order avoids them)"
+            )
     if not exact:
         messages.append(f"{len(selected)} views > exact_max={config.exact_max}: order by 2-opt/Or-opt heuristic")
     for a, b in zip(first[:-1], first[1:]):
@@ -203,4 +243,4 @@ def order_plan(
     )
 
 
-__all__ = ["PlannerConfig", "ViewPlan", "order_plan", "plan_views", "with_initial_view"]
+__all__ = ["ArcMisses", "PlannerConfig", "ViewPlan", "order_plan", "plan_views", "with_initial_view"]
