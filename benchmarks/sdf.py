@@ -8,7 +8,7 @@ update per new frame over a 10-frame stream of an analytic sphere (tests/sdf_sce
 query time of phi and phi + grad for 1k and 100k points; compile times separately. `--max-steps N`
 caps every training call at N steps (for the iSDF preset on a CPU, where one step takes seconds): the
 prior fit is scaled by (steps / N), an update gets its left-out steps added at the measured step time;
-such numbers are marked "scaled". `--budget N` sets `MapConfig.max_steps_per_update` (the steps a
+such numbers are marked "scaled". `--budget N` sets `MapConfig.schedule.max_steps_per_update` (the steps a
 frame asks for beyond N are carried over to the next updates; the steps still pending after the stream
 are reported); `--matmul bfloat16` sets `NetworkConfig.matmul_dtype`; `--profile` times the phases of
 `OnlineMap.update` (see `profile_updates`; not scaled under `--max-steps`) on a second map over the
@@ -81,12 +81,12 @@ def bench_preset(
     def capped(n):
         return n if cap is None else min(n, cap)
 
-    n_prior = cfg.prior_steps
+    n_prior = cfg.prior.steps
     out["prior_steps"] = n_prior
     if online_only:
         out.update(prior_compile_s=float("nan"), prior_fit_s=float("nan"), prior_scaled=False)
     # Prior fit from one frame (first call compiles).
-    pc = dataclasses.replace(cfg, prior_steps=capped(n_prior))
+    pc = dataclasses.replace(cfg, prior=dataclasses.replace(cfg.prior, steps=capped(n_prior)))
     if not online_only:
         _, t_first = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)).params)
         prior, t_run = _timed(lambda: S.fit_prior(frames[0], pc, jax.random.key(0)))
@@ -97,9 +97,11 @@ def bench_preset(
             vis, _ = sc.observed_surface(frames[:1])
             out["prior_visible_median_mm"] = 1e3 * float(np.median(np.abs(np.asarray(prior.phi(vis)))))
     # Online stream: update per new frame.
-    oc = dataclasses.replace(cfg, steps_keyframe=capped(cfg.steps_keyframe), steps_frame=capped(cfg.steps_frame))
-    if cfg.max_steps_per_update is not None:
-        oc = dataclasses.replace(oc, max_steps_per_update=capped(cfg.max_steps_per_update))
+    s = cfg.schedule
+    sched = dataclasses.replace(s, steps_keyframe=capped(s.steps_keyframe), steps_frame=capped(s.steps_frame))
+    if s.max_steps_per_update is not None:
+        sched = dataclasses.replace(sched, max_steps_per_update=capped(s.max_steps_per_update))
+    oc = dataclasses.replace(cfg, schedule=sched)
     region = S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
     om, t_create = _timed(lambda: S.OnlineMap(region, oc, jax.random.key(1)))
     out["online_create_s"] = t_create  # includes compiling the training loop and the keyframe test
@@ -110,7 +112,7 @@ def bench_preset(
         kfs.append(info.keyframe)
         steps_run.append(info.steps)
         # Steps left out by --max-steps (with a budget: the budget, as if the backlog never ran dry).
-        wanted = cfg.max_steps_per_update or (cfg.steps_keyframe if info.keyframe else cfg.steps_frame)
+        wanted = s.max_steps_per_update or (s.steps_keyframe if info.keyframe else s.steps_frame)
         missing.append(0 if cap is None else max(wanted - info.steps, 0))
     out["steps_per_update"] = steps_run
     out["pending_after_stream"] = om.pending_steps
@@ -177,7 +179,7 @@ def profile_updates(cfg: S.MapConfig, frames, shape) -> dict:
         t0 = time.perf_counter()
         np.asarray(om._device_update(copy, packed, 0, no_steps)[2])
         t_fixed = time.perf_counter() - t0
-        idx = jnp.asarray(rng.integers(0, int(np.count_nonzero(packed[:, 9] > packed[:, 8])), c.keyframe_rays))
+        idx = jnp.asarray(rng.integers(0, int(np.count_nonzero(packed[:, 9] > packed[:, 8])), c.schedule.keyframe_rays))
         rays = [jnp.asarray(packed[:, a:b])[idx] for a, b in ((0, 3), (3, 6), (8, 9), (9, 10))]
         rays[2:] = [r[:, 0] for r in rays[2:]]
         _, t_test = _timed(T.render_depth, om.map.params, *rays, net_cfg=c.network)
@@ -260,7 +262,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--budget",
         default="none",
-        help="comma list of MapConfig.max_steps_per_update values (none: no budget), each run per preset",
+        help="comma list of MapConfig.schedule.max_steps_per_update values (none: no budget), each run per preset",
     )
     ap.add_argument("--matmul", default="none", help="comma list of NetworkConfig.matmul_dtype values: none, bfloat16")
     ap.add_argument("--online-only", action="store_true", help="skip the prior fit and the queries")
@@ -292,7 +294,7 @@ def main(argv=None) -> int:
                 budget = None if b == "none" else int(b)
                 pc = presets[p]()
                 if budget is not None:
-                    pc = dataclasses.replace(pc, max_steps_per_update=budget)
+                    pc = dataclasses.replace(pc, schedule=dataclasses.replace(pc.schedule, max_steps_per_update=budget))
                 if mm != "none":
                     pc = dataclasses.replace(pc, network=dataclasses.replace(pc.network, matmul_dtype=mm))
                 r = bench_preset(p, pc, frames, shape, args.quick, cap, args.online_only, args.profile)

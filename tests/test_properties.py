@@ -693,7 +693,9 @@ _PROBES = np.asarray(_SPHERE.center) + np.array([[0, 0, 0], [0.08, 0, 0], [0, -0
 def _online_map(min_object_rays: int) -> OnlineMap:
     """An online map of the CPU preset (the same compiled update as tests/test_sdf.py's), 2 steps per
     keyframe and 1 per frame, shared by the examples (warm_up off: the first update compiles)."""
-    cfg = dataclasses.replace(cpu_preset(), min_object_rays=min_object_rays, steps_keyframe=2, steps_frame=1)
+    base = cpu_preset()
+    schedule = dataclasses.replace(base.schedule, min_object_rays=min_object_rays, steps_keyframe=2, steps_frame=1)
+    cfg = dataclasses.replace(base, schedule=schedule)
     return OnlineMap(_REGION, cfg, jax.random.key(3), warm_up=False)
 
 
@@ -775,4 +777,4 @@ def test_fit_prior_refuses_an_empty_or_one_pixel_frame_saying_what_is_wrong(fram
     region = _REGION if with_region else None
     with pytest.raises(BadFrameError) as err:
         fit_prior(frame, cpu_preset(), jax.random.key(0), region=region)
-    assert str(err.value) == _expected_refusal(frame, region, cpu_preset().min_object_rays)
+    assert str(err.value) == _expected_refusal(frame, region, cpu_preset().schedule.min_object_rays)

@@ -27,6 +27,11 @@ def _region(shape):
     return S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
 
 
+def _scheduled(**changes) -> S.MapConfig:
+    """CFG with these ScheduleConfig fields changed."""
+    return dataclasses.replace(CFG, schedule=dataclasses.replace(CFG.schedule, **changes))
+
+
 @pytest.fixture(scope="module", params=["sphere", "box"])
 def online(request):
     shape = sc.Sphere() if request.param == "sphere" else sc.Box()
@@ -204,7 +209,7 @@ def test_normals_are_safe_where_gradient_vanishes(x64):
 
 def test_same_key_same_parameters_and_different_key_differs():
     frame = sc.views(sc.Box(), 10)[1]
-    cfg = dataclasses.replace(CFG, prior_steps=15)
+    cfg = dataclasses.replace(CFG, prior=dataclasses.replace(CFG.prior, steps=15))
     a, b = (S.fit_prior(frame, cfg, jax.random.key(7)) for _ in range(2))
     c = S.fit_prior(frame, cfg, jax.random.key(8))
     la, lb, lc = (jax.tree_util.tree_leaves(m.params) for m in (a, b, c))
@@ -278,11 +283,11 @@ def test_sweeping_weights_and_parameters_does_not_recompile():
     om.update(sc.views(shape, 10)[0])
     n0 = T.train_steps._cache_size(), M._online_update._cache_size()
     for i, w in enumerate((0.1, 0.5)):
-        om._lp = dataclasses.replace(CFG, eik_weight=w, truncation=0.02 + w / 10).loss_params()
+        om._lp = dataclasses.replace(CFG.loss, eik_weight=w, truncation=0.02 + w / 10).params()
         om._state.opt_state.hyperparams["learning_rate"] = jnp.asarray(w * 1e-3, jnp.float32)
         om.train(2)
         om.update(sc.views(shape, 10)[i + 1])
-    budgeted = S.OnlineMap(_region(shape), dataclasses.replace(CFG, max_steps_per_update=3, keyframe_tol=0.2))
+    budgeted = S.OnlineMap(_region(shape), _scheduled(max_steps_per_update=3, keyframe_tol=0.2))
     assert budgeted.update(sc.views(shape, 10)[0]).steps == 3  # another schedule: same compilation
     assert (T.train_steps._cache_size(), M._online_update._cache_size()) == n0
 
@@ -297,22 +302,22 @@ def test_sweeping_weights_and_parameters_does_not_recompile():
 
 
 def test_step_budget_carries_keyframe_steps_over():
-    """MapConfig.max_steps_per_update: no update runs more than the budget; the steps a frame asks for
-    and does not get are carried over (pending) and run by later updates, train() or catch_up()."""
+    """MapConfig.schedule.max_steps_per_update: no update runs more than the budget; the steps a frame
+    asks for and does not get are carried over (pending) and run by later updates, train() or catch_up()."""
     shape = sc.Sphere()
     frames = sc.views(shape, 4, 40, 30)
-    budget = CFG.steps_frame  # an ordinary frame's steps: a keyframe's extra steps stay pending
-    cfg = dataclasses.replace(CFG, max_steps_per_update=budget)
+    budget = CFG.schedule.steps_frame  # an ordinary frame's steps: a keyframe's extra steps stay pending
+    cfg = _scheduled(max_steps_per_update=budget)
     om = S.OnlineMap(_region(shape), cfg, jax.random.key(0))
     owed = ran = n_kf = 0
     for f in frames:
         info = om.update(f)
-        owed += CFG.steps_keyframe if info.keyframe else CFG.steps_frame
+        owed += CFG.schedule.steps_keyframe if info.keyframe else CFG.schedule.steps_frame
         ran += info.steps
         n_kf += info.keyframe
         assert info.steps == budget and info.pending == om.pending_steps == owed - ran
     # Each keyframe (the first frame is one) leaves its steps beyond the budget pending.
-    extra = n_kf * (CFG.steps_keyframe - CFG.steps_frame)
+    extra = n_kf * (CFG.schedule.steps_keyframe - CFG.schedule.steps_frame)
     assert n_kf >= 1 and om.pending_steps == extra > 2
     om.train(2)
     assert om.pending_steps == extra - 2
@@ -321,9 +326,9 @@ def test_step_budget_carries_keyframe_steps_over():
     # Without a budget nothing is ever pending (the default, unchanged behaviour).
     plain = S.OnlineMap(_region(shape), CFG, jax.random.key(0), warm_up=False)
     info = plain.update(frames[0])
-    assert info.steps == CFG.steps_keyframe and info.pending == plain.pending_steps == 0
+    assert info.steps == CFG.schedule.steps_keyframe and info.pending == plain.pending_steps == 0
     with pytest.raises(ValueError, match="max_steps_per_update"):
-        S.OnlineMap(_region(shape), dataclasses.replace(CFG, max_steps_per_update=0))
+        S.OnlineMap(_region(shape), _scheduled(max_steps_per_update=0))
 
 
 def test_keyframes_beyond_max_replace_all_but_the_first():
@@ -331,7 +336,7 @@ def test_keyframes_beyond_max_replace_all_but_the_first():
     second slot; a map taken before an update stays usable (the update donates only the ray store)."""
     shape = sc.Sphere()
     frames = sc.views(shape, 4, 40, 30)
-    cfg = dataclasses.replace(CFG, max_keyframes=2, keyframe_fraction=1.01, steps_keyframe=1, steps_frame=1)
+    cfg = _scheduled(max_keyframes=2, keyframe_fraction=1.01, steps_keyframe=1, steps_frame=1)
     om = S.OnlineMap(_region(shape), cfg, jax.random.key(0))
     first_slot = cfg.samples.n_recent
     om.update(frames[0])

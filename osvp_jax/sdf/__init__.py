@@ -6,7 +6,16 @@ normal queries (Eqs. (3)-(5)), `as_function()` for jitted consumers, a marching-
 voxelization. This stage reads the world only through `osvp_jax.frames.Frame`.
 """
 
-from osvp_jax.sdf.maps import MapConfig, SDFMap, cpu_preset, isdf_preset
+from osvp_jax.sdf.maps import (
+    LossConfig,
+    MapConfig,
+    OptimizerConfig,
+    PriorFitConfig,
+    ScheduleConfig,
+    SDFMap,
+    cpu_preset,
+    isdf_preset,
+)
 from osvp_jax.sdf.mesh import VoxelGrid, extract_mesh, observed_part, phi_at, voxelize
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, cpu_network, init_params, isdf_network, sdf
 from osvp_jax.sdf.online import OnlineMap, UpdateInfo
@@ -19,14 +28,18 @@ from osvp_jax.sdf.training import LossParams, SampleConfig
 __all__ = [
     "BadFrameError",
     "FrameRays",
+    "LossConfig",
     "LossParams",
     "MapConfig",
     "NetworkConfig",
     "OnlineMap",
+    "OptimizerConfig",
+    "PriorFitConfig",
     "Region",
     "SDFMap",
     "SDFParams",
     "SampleConfig",
+    "ScheduleConfig",
     "UpdateInfo",
     "VoxelGrid",
     "as_function",

@@ -1,8 +1,9 @@
-"""The SDF map's configuration and the trained map: `MapConfig` (network, samples, schedule and loss
-weights of the prior and the online map), its presets `isdf_preset` and `cpu_preset`, the one AdamW
-optimizer both trainings share (`OPTIMIZER`, a static argument that never changes identity) with
-`init_train_state` (a train state with the config's learning rate and weight decay), and `SDFMap`, the
-result of `fit_prior` and `OnlineMap`: phi, grad phi and normal queries, a mesh and a voxelization.
+"""The SDF map's configuration and the trained map: `MapConfig` (network, samples and ray store, with
+the sub-configs `ScheduleConfig` of the online map, `PriorFitConfig` of the prior, `OptimizerConfig`
+and `LossConfig` of both), its presets `isdf_preset` and `cpu_preset`, the one AdamW optimizer both
+trainings share (`OPTIMIZER`, a static argument that never changes identity) with `init_train_state`
+(a train state with the config's learning rate and weight decay), and `SDFMap`, the result of
+`fit_prior` and `OnlineMap`: phi, grad phi and normal queries, a mesh and a voxelization.
 """
 
 from __future__ import annotations
@@ -21,42 +22,18 @@ OPTIMIZER = make_optimizer()  # one object: a static argument that never changes
 
 
 @dataclasses.dataclass(frozen=True)
-class MapConfig:
-    """Network, samples and schedule of an SDF map. Hashable; the floats become arrays at call time."""
+class LossConfig:
+    """iSDF's loss terms (osvp_jax.sdf.training); `params(dtype)` gives them as the arrays of LossParams."""
 
-    network: NetworkConfig
-    samples: SampleConfig
-    rays_stored: int = 2048  # rays kept per frame (sets the ray store's shape)
-    max_keyframes: int = 16
-    steps_keyframe: int = 60  # steps after a new keyframe
-    steps_frame: int = 10  # steps after an ordinary frame
-    # Step budget of one OnlineMap.update: None runs every step a frame asks for at once (the frame's
-    # steps_keyframe or steps_frame); n runs at most n and carries the rest over to the next updates
-    # (and to OnlineMap.train / catch_up), so a keyframe's extra steps are spread over the frames after
-    # it and every update's latency is bounded (iSDF trains continuously beside the stream instead).
-    max_steps_per_update: int | None = None
-    prior_steps: int = 300  # steps of fit_prior
-    prior_rays: int = 200  # fit_prior: rays per step
-    prior_back: int = 4  # fit_prior: samples per ray around the assumed back surface
-    prior_region: int = 256  # fit_prior: samples per step spread over the region
-    keyframe_rays: int = 400  # test rays of the keyframe check
-    keyframe_tol: float = 0.12  # relative depth error counted as "explained"
-    keyframe_fraction: float = 0.65  # keyframe if fewer than this fraction is explained
-    min_object_rays: int = 20  # fewer object rays: the frame misses the object
-    learning_rate: float = 4e-4
-    weight_decay: float = 0.012
-    truncation: float = 0.1
-    trunc_weight: float = 30.0
-    eik_weight: float = 0.27
-    eik_apply_dist: float = 0.1
-    grad_weight: float = 0.02
-    surface_sigma: float = 0.1
-    behind: float = 0.1
-    prior_region_margin: float = 0.03  # [m] the prior's region: around the visible and mirrored points
-    min_thickness: float = 0.02  # prior: least assumed depth of the object behind a visible point [m]
-    invalid_is_free: bool = True  # prior: pixels without depth look through free space
+    truncation: float = 0.1  # t [m]: |bound| <= t is the truncation region
+    trunc_weight: float = 30.0  # w_trunc of the truncation loss
+    eik_weight: float = 0.27  # w_eik of the eikonal loss
+    eik_apply_dist: float = 0.1  # d_eik [m]: eikonal loss only where |bound| > d_eik
+    grad_weight: float = 0.02  # w_grad of the gradient loss (used when SampleConfig.grad_loss)
+    surface_sigma: float = 0.1  # [m] sigma of the samples around the measured depth
+    behind: float = 0.1  # [m] stratified samples reach this far behind the (back) surface
 
-    def loss_params(self, dtype=jnp.float32) -> LossParams:
+    def params(self, dtype=jnp.float32) -> LossParams:
         return loss_params(
             self.truncation,
             self.trunc_weight,
@@ -69,9 +46,62 @@ class MapConfig:
         )
 
 
+@dataclasses.dataclass(frozen=True)
+class OptimizerConfig:
+    """AdamW's hyperparameters (set on the shared OPTIMIZER's state by `init_train_state`)."""
+
+    learning_rate: float = 4e-4  # AdamW step size
+    weight_decay: float = 0.012  # AdamW decoupled weight decay
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleConfig:
+    """The online map's training schedule and keyframes (OnlineMap.update)."""
+
+    max_keyframes: int = 16  # keyframe slots of the replay window
+    steps_keyframe: int = 60  # steps after a new keyframe
+    steps_frame: int = 10  # steps after an ordinary frame
+    # Step budget of one OnlineMap.update: None runs every step a frame asks for at once (the frame's
+    # steps_keyframe or steps_frame); n runs at most n and carries the rest over to the next updates
+    # (and to OnlineMap.train / catch_up), so a keyframe's extra steps are spread over the frames after
+    # it and every update's latency is bounded (iSDF trains continuously beside the stream instead).
+    max_steps_per_update: int | None = None
+    keyframe_rays: int = 400  # test rays of the keyframe check
+    keyframe_tol: float = 0.12  # relative depth error counted as "explained"
+    keyframe_fraction: float = 0.65  # keyframe if fewer than this fraction is explained
+    min_object_rays: int = 20  # fewer object rays: the frame misses the object (prior and online)
+
+
+@dataclasses.dataclass(frozen=True)
+class PriorFitConfig:
+    """fit_prior's steps, samples and the closing of the shape behind the visible surface."""
+
+    steps: int = 300  # AdamW steps of fit_prior
+    rays: int = 200  # rays per step
+    back: int = 4  # samples per ray around the assumed back surface
+    region: int = 256  # samples per step spread over the region
+    region_margin: float = 0.03  # [m] the prior's region: around the visible and mirrored points
+    min_thickness: float = 0.02  # [m] least assumed depth of the object behind a visible point
+    invalid_is_free: bool = True  # pixels without depth look through free space
+
+
+@dataclasses.dataclass(frozen=True)
+class MapConfig:
+    """Network, samples, ray store, online schedule, prior fit, optimizer and loss of an SDF map.
+    Hashable; the floats become arrays at call time."""
+
+    network: NetworkConfig
+    samples: SampleConfig
+    rays_stored: int = 2048  # rays kept per frame (sets the ray store's shape)
+    schedule: ScheduleConfig = ScheduleConfig()
+    prior: PriorFitConfig = PriorFitConfig()
+    optimizer: OptimizerConfig = OptimizerConfig()
+    loss: LossConfig = LossConfig()
+
+
 def isdf_preset() -> MapConfig:
     """iSDF's Franka configuration: 6 x 256 network, 5-frame window x 200 rays x 27 samples."""
-    return MapConfig(network=isdf_network(), samples=SampleConfig(), prior_steps=200)
+    return MapConfig(network=isdf_network(), samples=SampleConfig(), prior=PriorFitConfig(steps=200))
 
 
 def cpu_preset() -> MapConfig:
@@ -79,26 +109,25 @@ def cpu_preset() -> MapConfig:
     return MapConfig(
         network=cpu_network(),
         samples=SampleConfig(n_recent=2, n_keyframes=2, rays_per_frame=64, n_stratified=6, n_surface=6),
-        steps_keyframe=12,
-        steps_frame=6,
-        prior_steps=250,
-        prior_rays=128,
-        learning_rate=1e-3,
-        weight_decay=1e-4,
-        truncation=0.03,
-        trunc_weight=30.0,
-        eik_weight=0.3,
-        eik_apply_dist=0.0,
-        surface_sigma=0.015,
-        behind=0.03,
+        schedule=ScheduleConfig(steps_keyframe=12, steps_frame=6),
+        prior=PriorFitConfig(steps=250, rays=128),
+        optimizer=OptimizerConfig(learning_rate=1e-3, weight_decay=1e-4),
+        loss=LossConfig(
+            truncation=0.03,
+            trunc_weight=30.0,
+            eik_weight=0.3,
+            eik_apply_dist=0.0,
+            surface_sigma=0.015,
+            behind=0.03,
+        ),
     )
 
 
 def init_train_state(params, config: MapConfig, n_slots: int):
     state = init_state(params, OPTIMIZER, n_slots)
     hp = state.opt_state.hyperparams
-    hp["learning_rate"] = jnp.asarray(config.learning_rate, jnp.float32)
-    hp["weight_decay"] = jnp.asarray(config.weight_decay, jnp.float32)
+    hp["learning_rate"] = jnp.asarray(config.optimizer.learning_rate, jnp.float32)
+    hp["weight_decay"] = jnp.asarray(config.optimizer.weight_decay, jnp.float32)
     return state
 
 

@@ -44,7 +44,7 @@ class UpdateInfo(NamedTuple):
     steps: int  # training steps this update ran
     loss: float  # mean loss of the last step (NaN if skipped or no step ran)
     explained: float  # keyframe check: fraction of test rays whose rendered depth was within tolerance
-    pending: int = 0  # steps owed after this update (carried over under MapConfig.max_steps_per_update)
+    pending: int = 0  # steps owed after this update (carried over under MapConfig.schedule.max_steps_per_update)
 
 
 class UpdateSchedule(NamedTuple):
@@ -57,10 +57,11 @@ class UpdateSchedule(NamedTuple):
 def update_schedule(config: MapConfig, budget: int | None) -> UpdateSchedule:
     """The config's schedule with `budget` steps per update (None: no budget). The explained test rays
     needed for "no keyframe" are the least count with count / keyframe_rays >= keyframe_fraction."""
-    n = config.keyframe_rays
-    needed = sum(k / n < config.keyframe_fraction for k in range(n + 1))
-    steps = [config.steps_keyframe, config.steps_frame, 2**30 if budget is None else budget, needed]
-    return UpdateSchedule(jnp.asarray(steps, jnp.int32), jnp.asarray(config.keyframe_tol, jnp.float32))
+    s = config.schedule
+    n = s.keyframe_rays
+    needed = sum(k / n < s.keyframe_fraction for k in range(n + 1))
+    steps = [s.steps_keyframe, s.steps_frame, 2**30 if budget is None else budget, needed]
+    return UpdateSchedule(jnp.asarray(steps, jnp.int32), jnp.asarray(s.keyframe_tol, jnp.float32))
 
 
 class _Replay(NamedTuple):
@@ -173,11 +174,11 @@ class OnlineMap:
 
     `update(frame)` stores the frame's rays, decides whether it is a keyframe (fewer than
     `keyframe_fraction` of `keyframe_rays` test rays rendered within `keyframe_tol` relative depth
-    error), and takes `steps_keyframe` or `steps_frame` AdamW steps over the window (with
-    `MapConfig.max_steps_per_update`, at most that many now; the rest stay `pending_steps` and run in
-    the next updates, `train` or `catch_up`). Unusable frames are skipped with a warning and leave the
-    map unchanged. `map` is the current SDFMap. With `warm_up` (default) the constructor compiles the
-    update and the training loop, so that no update pays for compilation.
+    error, all of `MapConfig.schedule`), and takes `steps_keyframe` or `steps_frame` AdamW steps over
+    the window (with `max_steps_per_update`, at most that many now; the rest stay `pending_steps` and
+    run in the next updates, `train` or `catch_up`). Unusable frames are skipped with a warning and
+    leave the map unchanged. `map` is the current SDFMap. With `warm_up` (default) the constructor
+    compiles the update and the training loop, so that no update pays for compilation.
 
     The ray store stays on the device; an update is one jitted call (`_online_update`: keyframe test,
     slot choice, training) and one host sync, after the frame's rays are computed in NumPy.
@@ -189,15 +190,15 @@ class OnlineMap:
         self.config = cpu_preset() if config is None else config
         if self.config.samples.n_recent < 1:
             raise ValueError("OnlineMap needs config.samples.n_recent >= 1")
-        budget = self.config.max_steps_per_update
+        budget = self.config.schedule.max_steps_per_update
         if budget is not None and (not isinstance(budget, int) or budget < 1):
-            raise ValueError(f"MapConfig.max_steps_per_update must be None or a positive int, got {budget!r}")
+            raise ValueError(f"MapConfig.schedule.max_steps_per_update must be None or a positive int, got {budget!r}")
         key = jax.random.key(0) if key is None else key
         self._key, k_init, k_updates, k_rays = jax.random.split(key, 4)
         self._rng = host_rng(k_rays)  # draws the stored rays of frames with more than rays_stored
         self.region = region
         c = self.config
-        self.n_slots = c.samples.n_recent + c.max_keyframes
+        self.n_slots = c.samples.n_recent + c.schedule.max_keyframes
         params = init_params(c.network, k_init, region.center, region.half_extent)
         self._params = params
         self._state = init_train_state(params, c, self.n_slots)
@@ -205,7 +206,7 @@ class OnlineMap:
         self.n_frames = 0
         self._n_keyframes = 0
         self._pending = 0
-        self._lp = c.loss_params()
+        self._lp = c.loss.params()
         self._schedule = update_schedule(c, budget)
         self._no_image = _dummy_image()
         if warm_up:
@@ -222,7 +223,7 @@ class OnlineMap:
 
     @property
     def pending_steps(self) -> int:
-        """Training steps owed to the frames so far and not yet run (see MapConfig.max_steps_per_update)."""
+        """Training steps owed to the frames so far and not yet run (see MapConfig.schedule.max_steps_per_update)."""
         return self._pending
 
     @property
@@ -245,7 +246,7 @@ class OnlineMap:
         loss, is_kf, steps, n_explained, pending, n_kf = np.asarray(info).tolist()
         self.n_frames += 1
         self._pending, self._n_keyframes = int(pending), int(n_kf)
-        return UpdateInfo(True, bool(is_kf), int(steps), loss, n_explained / c.keyframe_rays, self._pending)
+        return UpdateInfo(True, bool(is_kf), int(steps), loss, n_explained / c.schedule.keyframe_rays, self._pending)
 
     def _device_update(self, replay: _Replay, frame: np.ndarray, pending: int, schedule: UpdateSchedule):
         c = self.config
@@ -260,7 +261,7 @@ class OnlineMap:
             self._no_image,
             net_cfg=c.network,
             cfg=c.samples,
-            keyframe_rays=c.keyframe_rays,
+            keyframe_rays=c.schedule.keyframe_rays,
             optimizer=OPTIMIZER,
         )
 

@@ -7,16 +7,16 @@ How the prior closes the shape behind the visible surface (one frame sees only t
 1. *Object region.* phi = max(network, box SDF of the region): outside the region box phi > 0
    (free space), so the zero level set is bounded and marching cubes over a grid that covers the
    region returns a closed mesh. By default the region is the bounding box of the visible points
-   and their mirror images (below), plus `prior_region_margin`.
+   and their mirror images (below), plus `MapConfig.prior.region_margin`.
 2. *Closing prior (mirror symmetry).* Each visible point p_i is mirrored through the plane
    perpendicular to the mean viewing direction a at the depth of the farthest visible point
    (t_max): the assumed back surface lies 2 (t_max - t_i) behind p_i along a (at least
-   `min_thickness`). Along each ray, samples between the front and this back surface are inside
+   `prior.min_thickness`). Along each ray, samples between the front and this back surface are inside
    (negative bound), samples beyond it outside again; both front and back points enter the
    batch-distance bound.
 3. *Free space around the silhouette.* Samples spread over the region are projected into the
    frame: in front of the measured depth, or on a pixel without an object (or, with
-   `invalid_is_free`, without a measurement) they are free; between front and back, inside.
+   `prior.invalid_is_free`, without a measurement) they are free; between front and back, inside.
 """
 
 from __future__ import annotations
@@ -42,9 +42,9 @@ def prior_samples(config: MapConfig) -> SampleConfig:
         config.samples,
         n_recent=1,
         n_keyframes=0,
-        rays_per_frame=config.prior_rays,
-        n_back=config.prior_back,
-        n_region=config.prior_region,
+        rays_per_frame=config.prior.rays,
+        n_back=config.prior.back,
+        n_region=config.prior.region,
     )
 
 
@@ -73,7 +73,7 @@ def fit_prior(frame: Frame, config: MapConfig | None = None, key=None, region: R
 
     Args:
       frame: the initial frame (depth [m], intrinsics, T_world_cam).
-      config: a MapConfig (default `cpu_preset()`); `prior_steps` AdamW steps are taken.
+      config: a MapConfig (default `cpu_preset()`); `config.prior.steps` AdamW steps are taken.
       key: PRNG key (default key 0); same key and frame give the same parameters.
       region: the object region; None estimates it from the frame (all valid pixels are the object).
     Raises BadFrameError for an unusable frame (no valid depth, bad pose, object missed).
@@ -93,8 +93,8 @@ def fit_prior(frame: Frame, config: MapConfig | None = None, key=None, region: R
         jnp.zeros((1,), jnp.int32),
         jnp.ones((1,), bool),
         img,
-        config.loss_params(),
-        config.prior_steps,
+        config.loss.params(),
+        config.prior.steps,
         k_train,
         net_cfg=config.network,
         cfg=samples,

@@ -92,10 +92,10 @@ def frame_rays(
     D = np.sqrt(np.einsum("ij,ij->i", p - o, p - o))
     is_obj = np.ones(len(p), bool) if region is None else region.contains(p, 1e-6)
     n_obj = int(is_obj.sum())
-    if n_obj < config.min_object_rays:
+    if n_obj < config.schedule.min_object_rays:
         raise BadFrameError(
             f"{name} misses the object: {n_obj} of {len(p)} valid pixels hit the object region "
-            f"(need {config.min_object_rays})"
+            f"(need {config.schedule.min_object_rays})"
         )
     back = np.full(len(p), BIG)
     back_pts = np.zeros((0, 3))
@@ -104,18 +104,18 @@ def frame_rays(
         a /= np.linalg.norm(a)
         t = (p[is_obj] - o[is_obj]) @ a
         t_max = np.quantile(t, 0.98)
-        thick = np.maximum(2.0 * (t_max - t), config.min_thickness)
+        thick = np.maximum(2.0 * (t_max - t), config.prior.min_thickness)
         back[is_obj] = D[is_obj] + thick / np.maximum(d[is_obj] @ a, 0.2)
         back_pts = o[is_obj] + back[is_obj, None] * d[is_obj]
     if region is None:
-        region = Region.from_points(np.concatenate([p[is_obj], back_pts]), config.prior_region_margin)
+        region = Region.from_points(np.concatenate([p[is_obj], back_pts]), config.prior.region_margin)
         is_obj = region.contains(p, 1e-6)
     t0, t1 = _ray_box(o, d, region.lo, region.hi)
     keep = np.flatnonzero((t1 > t0) & (t0 < D))
     if len(keep) > config.rays_stored:
         keep = keep[np.sort(rng.choice(len(keep), config.rays_stored, replace=False))]
     Dk, bk, t0k = D[keep], back[keep], t0[keep]
-    t_far = np.maximum(np.minimum(np.where(bk < 0.5 * BIG, bk, Dk) + config.behind, t1[keep]), t0k)
+    t_far = np.maximum(np.minimum(np.where(bk < 0.5 * BIG, bk, Dk) + config.loss.behind, t1[keep]), t0k)
     packed = np.zeros((config.rays_stored, RAY_COLUMNS), np.float32)
     packed[:, 6:8] = (1.0, BIG)  # padding: depth 1, no back surface, empty [t_near, t_far]
     packed[: len(keep)] = np.column_stack([o[keep], d[keep], Dk, bk, t0k, t_far])
@@ -137,6 +137,6 @@ def frame_rays(
         jnp.asarray(T[:3, :3], jnp.float32),
         jnp.asarray(T[:3, 3], jnp.float32),
         jnp.asarray([K.fx, K.fy, K.cx, K.cy], jnp.float32),
-        jnp.asarray(bool(config.invalid_is_free)),
+        jnp.asarray(bool(config.prior.invalid_is_free)),
     )
     return region, rays, img
