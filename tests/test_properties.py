@@ -27,22 +27,22 @@ import trimesh
 from jax.tree_util import Partial
 
 hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is in the test extra: pip install -e '.[test]'")
-from hypothesis import HealthCheck, event, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-from hypothesis.extra import numpy as hnp  # noqa: E402
-from replan_paths import SPHERE_CENTER, SPHERE_RADIUS  # noqa: E402
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+from replan_paths import SPHERE_CENTER, SPHERE_RADIUS
 
-from kinematics import fk  # noqa: E402
-from osvp_jax import campaign, replan  # noqa: E402
-from osvp_jax.frames import Frame, Intrinsics, backproject  # noqa: E402
-from osvp_jax.planner.ordering import path_cost, shortest_open_path  # noqa: E402
-from osvp_jax.planner.setcover import set_cover  # noqa: E402
-from osvp_jax.replan import analytic_sdf  # noqa: E402
-from osvp_jax.replan import window as win_ops  # noqa: E402
-from osvp_jax.sdf import BadFrameError, OnlineMap, Region, cpu_preset, fit_prior  # noqa: E402
-from osvp_jax.sdf.rays import check_frame  # noqa: E402
-from osvp_jax.world.objects import load_mesh_file, normalize_mesh  # noqa: E402
-from tests import sdf_scenes as sc  # noqa: E402
+from kinematics import fk
+from osvp_jax import campaign, replan
+from osvp_jax.frames import Frame, Intrinsics, backproject
+from osvp_jax.planner.ordering import path_cost, shortest_open_path
+from osvp_jax.planner.setcover import set_cover
+from osvp_jax.replan import analytic_sdf
+from osvp_jax.replan import window as win_ops
+from osvp_jax.sdf import BadFrameError, OnlineMap, Region, cpu_preset, fit_prior
+from osvp_jax.sdf.rays import check_frame
+from osvp_jax.world.objects import load_mesh_file, normalize_mesh
+from tests import sdf_scenes as sc
 
 FUZZ = settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 
