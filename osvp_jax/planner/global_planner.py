@@ -212,7 +212,7 @@ def order_plan(
         if np.nansum(along) > 0:
             messages.append(
                 f"{int((along > 0).sum())} of {len(order) - 1} arcs between the views leave the arm's reach "
-                f"at some of their {config.reach_samples} poses checked (no order avoids them)"
+                f"at some of their {config.reach_samples} poses checked (the best order found keeps them)"
             )
     if not exact:
         messages.append(f"{len(selected)} views > exact_max={config.exact_max}: order by 2-opt/Or-opt heuristic")
