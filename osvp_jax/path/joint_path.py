@@ -106,9 +106,7 @@ def solve_joint_path(
     # with a jump. No smoothness pull here: a far previous waypoint would bias the pose.
     retry_weights = dataclasses.replace(weights, smoothness=0.0)
     base = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed), config.n_retry_seeds), np.float64)
-    hints = np.zeros((0, robot.n_dof)) if q_hints is None else np.asarray(q_hints, np.float64).reshape(-1, robot.n_dof)
-    if len(hints):  # copies of the last up to a multiple of 8: plans of 5-8 views share compilations
-        hints = np.concatenate([hints, np.repeat(hints[-1:], -len(hints) % 8, axis=0)])
+    hints = padded_hints(q_hints, robot.n_dof)
     seeds = np.concatenate([hints, base])
     for _ in range(2):
         bad = np.flatnonzero(~good | (jumps(q) > config.max_joint_step))
@@ -179,6 +177,22 @@ def view_interpolated_seeds(path: PosePath, q_views) -> np.ndarray:
     return (1.0 - t) * q_views[seg] + t * q_views[b]
 
 
+def padded_hints(q_hints, n_dof: int) -> np.ndarray:
+    """q_hints (H, n_dof) [rad] with copies of the last up to a multiple of 8 rows (plans of 5-8 views
+    share compilations); (0, n_dof) for None."""
+    if q_hints is None:
+        return np.zeros((0, n_dof))
+    hints = np.asarray(q_hints, np.float64).reshape(-1, n_dof)
+    return np.concatenate([hints, np.repeat(hints[-1:], -len(hints) % 8, axis=0)]) if len(hints) else hints
+
+
+def branch_seeds(robot: Robot, hints: np.ndarray, config: JointPathConfig) -> np.ndarray:
+    """The branch choice's IK seeds: `padded_hints` rows, then `config.n_branch_seeds` random
+    configurations (their own key); (H + n_branch_seeds, n_dof) [rad]."""
+    rand = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed + 1), config.n_branch_seeds), np.float64)
+    return np.concatenate([hints, rand])
+
+
 def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: JointPathConfig, weights, own=None):
     """Re-choose every waypoint's IK solution among several branches so that the whole path jumps least.
 
@@ -191,8 +205,7 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
     large detour). own (K, 7): one more seed per pose (its own, e.g. `view_interpolated_seeds`)."""
     K = len(q)
     dtype = robot.lower.dtype
-    rand = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed + 1), config.n_branch_seeds), np.float64)
-    seeds = np.concatenate([hints, rand])
+    seeds = branch_seeds(robot, hints, config)
     m = padded_size(K)
 
     def padk(x):
@@ -283,9 +296,11 @@ def bridge_jumps(q: np.ndarray, max_step: float = 0.1) -> tuple[np.ndarray, np.n
 __all__ = [
     "JointPath",
     "JointPathConfig",
+    "branch_seeds",
     "bridge_jumps",
     "count_jumps",
     "false_runs",
+    "padded_hints",
     "solve_joint_path",
     "view_interpolated_seeds",
 ]

@@ -10,14 +10,13 @@ the price the view order pays for that arc (`osvp_jax.planner.order_plan`).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from kinematics.model import Robot
 from osvp_jax import ik as ik_core
 from osvp_jax.path.interpolate import interpolate_batch, padded_size
-from osvp_jax.path.joint_path import JointPathConfig
+from osvp_jax.path.joint_path import JointPathConfig, branch_seeds, padded_hints
 
 
 def arc_misses(
@@ -57,14 +56,12 @@ def arc_misses(
         jnp.asarray(t[rows], dtype),
         exact_endpoints,
     )
-    hints = np.asarray(q_views, np.float64).reshape(-1, robot.n_dof)
-    hints = np.concatenate([hints, np.repeat(hints[-1:], -len(hints) % 8, axis=0)])
-    rand = np.asarray(ik_core.random_seeds(robot, jax.random.key(config.seed + 1), config.n_branch_seeds))
+    seeds = branch_seeds(robot, padded_hints(q_views, robot.n_dof), config)
     res = ik_core.solve_seeds(
         robot,
         p,
         R,
-        jnp.asarray(np.concatenate([hints, rand]), dtype),
+        jnp.asarray(seeds, dtype),
         jnp.zeros((m, robot.n_dof), dtype),
         ik_core.IKWeights(smoothness=0.0),
         config.retry_ik,

@@ -34,16 +34,7 @@ class LossConfig:
     behind: float = 0.1  # [m] stratified samples reach this far behind the (back) surface
 
     def params(self, dtype=jnp.float32) -> LossParams:
-        return loss_params(
-            self.truncation,
-            self.trunc_weight,
-            self.eik_weight,
-            self.eik_apply_dist,
-            self.grad_weight,
-            self.surface_sigma,
-            self.behind,
-            dtype,
-        )
+        return loss_params(**dataclasses.asdict(self), dtype=dtype)
 
 
 @dataclasses.dataclass(frozen=True)
