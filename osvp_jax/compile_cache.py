@@ -20,7 +20,7 @@ from pathlib import Path
 
 ENV = "OSVP_JAX_CACHE"  # a folder for the cache, or "off" to disable it
 OFF = ("off", "none", "0", "false", "no")
-MIN_COMPILE_S = 0.1  # [s] compilations shorter than this are not written (JAX's default is 1 s)
+MIN_COMPILE_S = 0.0  # [s] compilations shorter than this are not written (JAX's default: 1 s; 0: every one)
 
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # every XLA compile request (hits included)
 TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"

@@ -114,3 +114,85 @@ def test_a_bad_mesh_fails_cleanly(tmp_path):
     outcome = experiment.run_trial(str(bad), "ours", 0, tmp_path / "t")
     assert outcome.status == "failed" and "broken.obj" in outcome.reason
     assert (tmp_path / "t" / "metrics.json").is_file()
+
+
+def _wall_with_hidden_post():
+    """A wall (0.12 x 0.05 x 0.10 m) and, 6 cm behind it, a post (radius 15 mm, 35 mm high) that the
+    wall hides from a camera in front of it below 40 degrees of elevation: (the object, the post
+    alone) in the object's frame."""
+    import trimesh
+
+    wall = trimesh.creation.box(extents=(0.12, 0.05, 0.10))
+    wall.apply_translation((0.0, 0.0, 0.05))
+    post = trimesh.creation.cylinder(radius=0.015, height=0.035, sections=24)
+    post.apply_translation((0.0, 0.10, 0.0175))
+    return trimesh.util.concatenate([wall, post]), post
+
+
+def _front_views_only(ctx):
+    """ours' plan cut to the initial view and the planned view nearest it: a planned path that stays
+    in front of the wall, as a prior that missed the far side would give."""
+    import dataclasses
+
+    from osvp_jax.pipeline import plan_ours
+
+    plan = plan_ours(ctx)
+    d = np.linalg.norm(plan.T_world_cam[1:, :3, 3] - plan.T_world_cam[0, :3, 3], axis=1)
+    keep = np.array([0, 1 + int(np.argmin(d))])
+    return dataclasses.replace(
+        plan, T_world_cam=plan.T_world_cam[keep], q=plan.q[keep], candidate_index=plan.candidate_index[keep]
+    )
+
+
+def test_online_views_find_a_part_the_planned_path_never_sees():
+    """Issue 19's analytic scene: the camera starts in front of the wall and the planned path stays
+    there, so no frame of it sees the post behind (coverage of the post 0). The online views plan for
+    the surface left unobserved (the wall's far side, then the post's frontier) and see the post:
+    coverage >= 0.9, both counted within the radius at which the online views call a point observed
+    (`OnlineViewsConfig.observed_radius`, 1 cm: 2.5 pixels at d* in these 64x48 frames)."""
+    import dataclasses
+
+    import jax
+    import trimesh
+
+    from osvp_jax import pipeline
+    from osvp_jax.frames import Intrinsics, backproject
+
+    mesh, post = _wall_with_hidden_post()
+    scene = world.make_scene(world.load_object(mesh))
+    base = experiment.TrialConfig()
+    pc = dataclasses.replace(
+        base.pipeline, image=(64, 48), online_views=pipeline.OnlineViewsConfig(max_rounds=1, max_extra_path=5.0)
+    )  # one round, with a path budget for views round the wall (the planned path is 0.3 m)
+    config = dataclasses.replace(
+        base, initial_azimuth_deg=(-100.0, -80.0), initial_elevation_deg=(30.0, 40.0), pipeline=pc
+    )
+    q0 = experiment.initial_configuration(scene, scene.robot, 0, config)
+    intrinsics = Intrinsics.realsense_d435(*pc.image)
+    camera = experiment.SimulatedCamera(scene, intrinsics, config.camera, 0)
+    frames, first_online = [], []
+
+    def capture(q, time):
+        frames.append(camera(q, time))
+        return frames[-1]
+
+    def progress(stage, done=None, total=None):
+        if stage == "online views" and not first_online:
+            first_online.append(len(frames))
+
+    result = pipeline.run_pipeline(
+        capture, scene.robot, q0, pc, jax.random.key(0), plan_fn=_front_views_only, progress=progress
+    )
+    post_world = post.copy()
+    post_world.apply_translation(scene.object_mesh_world.bounds[0] - mesh.bounds[0])
+    samples, face = trimesh.sample.sample_surface_even(post_world, 800, seed=0)
+    samples = samples[post_world.face_normals[face][:, 2] > -0.5]  # the side and top: the bottom is on the table
+    radius = pc.online_views.observed_radius
+
+    def post_coverage(fs):
+        return metrics.coverage(samples, np.concatenate([backproject(f)[0] for f in fs]), radius)
+
+    (n_planned,) = first_online
+    assert result.plan.n_views == 2 and result.diagnostics["n_online_views"] >= 1, result.messages
+    assert post_coverage(frames[:n_planned]) <= 0.02
+    assert post_coverage(frames) >= 0.9, result.messages

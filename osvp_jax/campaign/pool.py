@@ -16,6 +16,7 @@ import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
+from osvp_jax import compile_cache
 from osvp_jax.campaign.results import TrialFn, make_row
 
 # --------------------------------------------------------------------------------------------------
@@ -84,7 +85,7 @@ def _worker_init(counter, devices: tuple[str, ...], cache_dir: str | None, mem_f
         os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{mem_fraction:.3f}")
     if cache_dir:
         os.environ["JAX_COMPILATION_CACHE_DIR"] = cache_dir
-        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(compile_cache.MIN_COMPILE_S))
         import sys
 
         if "jax" in sys.modules:  # imported already (e.g. by the parent's __main__): jax read its env then

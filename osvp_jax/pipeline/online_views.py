@@ -264,7 +264,8 @@ def add_views(
         elif est.n_unobserved_voxels < online_config.min_unobserved:
             stop = f"{est.n_unobserved_voxels} unobserved voxels left (< {online_config.min_unobserved})"
         elif round_i == online_config.max_rounds:
-            stop = f"the {online_config.max_rounds} rounds are spent"
+            n = online_config.max_rounds
+            stop = "the round is spent" if n == 1 else f"the {n} rounds are spent"
         elif n_added >= online_config.max_views:
             stop = f"the view budget ({online_config.max_views}) is spent"
         if stop:
@@ -319,7 +320,7 @@ def add_views(
         n_added += keep - 1
         messages.append(
             f"online views, round {round_i + 1}: estimated coverage {est.coverage:.3f}, "
-            f"{keep - 1} views added for {int(est.targets.sum())} unobserved points "
+            f"{keep - 1} view{'s' if keep != 2 else ''} added for {int(est.targets.sum())} unobserved points "
             f"({est.n_frontier} on M_c's frontier), {length:.2f} m"
         )
         est, mesh = estimate()
