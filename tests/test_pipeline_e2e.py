@@ -147,9 +147,9 @@ def _front_views_only(ctx):
 def test_online_views_find_a_part_the_planned_path_never_sees():
     """Issue 19's analytic scene: the camera starts in front of the wall and the planned path stays
     there, so no frame of it sees the post behind (coverage of the post 0). The online views plan for
-    the surface left unobserved (the wall's far side, then the post's frontier) and see the post:
-    coverage >= 0.9, both counted within the radius at which the online views call a point observed
-    (`OnlineViewsConfig.observed_radius`, 1 cm: 2.5 pixels at d* in these 64x48 frames)."""
+    the surface left unobserved (the wall's far side) and the one view added sees the post: coverage
+    >= 0.9 (0.93 measured), both counted within the radius at which the online views call a point
+    observed (`OnlineViewsConfig.observed_radius`, 1 cm: 2.5 pixels at d* in these 64x48 frames)."""
     import dataclasses
 
     import jax
@@ -162,8 +162,10 @@ def test_online_views_find_a_part_the_planned_path_never_sees():
     scene = world.make_scene(world.load_object(mesh))
     base = experiment.TrialConfig()
     pc = dataclasses.replace(
-        base.pipeline, image=(64, 48), online_views=pipeline.OnlineViewsConfig(max_rounds=1, max_extra_path=5.0)
-    )  # one round, with a path budget for views round the wall (the planned path is 0.3 m)
+        base.pipeline,
+        image=(64, 48),
+        online_views=pipeline.OnlineViewsConfig(max_rounds=1, max_views=1, max_extra_path=5.0),
+    )  # one view added, with a path budget for going round the wall (the planned path is 0.3 m)
     config = dataclasses.replace(
         base, initial_azimuth_deg=(-100.0, -80.0), initial_elevation_deg=(30.0, 40.0), pipeline=pc
     )
