@@ -55,8 +55,7 @@ def bound(name: str, n_el: int, n_az: int, image: tuple[int, int], config: exper
             p, _ = backproject(frame)
             points.append(p[mask[frame.valid()]])
     cloud = np.concatenate(points)
-    table = float(mesh.bounds[0, 2])
-    on_table = (samples[:, 2] - table < ON_TABLE_HEIGHT) & (normals[:, 2] < ON_TABLE_NZ)
+    on_table = (samples[:, 2] - scene.config.table_height < ON_TABLE_HEIGHT) & (normals[:, 2] < ON_TABLE_NZ)
     return {
         "object": name,
         "n_views": n_el * n_az,
