@@ -75,7 +75,9 @@ class Method:
     its rows in table.md), `plan_fn` (PlanContext -> ViewPlan), whether it `replans` while the robot
     moves, and what it changes in the trial's pipeline config (`pipeline_config`): `join` and
     `capture` (None: as configured), `online_views` (on, with the configured settings or the
-    defaults) and `paper_window` (the execution of `ExecutionConfig.paper`, the sliding window of 20)."""
+    defaults), `paper_window` (the execution of `ExecutionConfig.paper`, the sliding window of 20) and
+    `price_bridges` (False: the path IK's branch choice ignores where a branch switch takes the
+    camera, `JointPathConfig.excursion_weight` = 0)."""
 
     name: str
     display: str
@@ -85,6 +87,7 @@ class Method:
     capture: str | None = None
     online_views: bool = False
     paper_window: bool = False
+    price_bridges: bool = True
 
     def pipeline_config(self, config: PipelineConfig) -> PipelineConfig:
         """The pipeline config this method runs with, from the trial's."""
@@ -94,20 +97,30 @@ class Method:
             ex = config.execution
             rest = {f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"}
             config = dataclasses.replace(config, execution=ExecutionConfig.paper(**rest))
+        if not self.price_bridges:
+            config = dataclasses.replace(
+                config, joint_path=dataclasses.replace(config.joint_path, excursion_weight=0.0)
+            )
         changes = {k: v for k, v in (("join", self.join), ("capture", self.capture)) if v is not None}
         return dataclasses.replace(config, **changes) if changes else config
 
 
 #: The methods by name, in Table I's order: ours and the two baselines (as their papers describe them:
-#: straight paths, images at the views), then the ablations: ours learning online views, the paper's
+#: straight paths, images at the views, each pose's IK branch chosen without pricing where a switch
+#: takes the camera), then the ablations: ours learning online views, the paper's
 #: sliding window of 20, our initial path executed as planned, and the baselines joined by our SLERP
 #: path with video capture. The first three are Table I's main rows (`osvp-jax bench`'s default).
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("ours", "Ours", plan_ours, replans=True),
-        Method("dm-osvp", "DM-OSVP", baselines.plan_dm_osvp, replans=False, join="straight", capture="views"),
-        Method("ma-scvp", "MA-SCVP", baselines.plan_ma_scvp, replans=False, join="straight", capture="views"),
+        *(
+            Method(name, display, plan, replans=False, join="straight", capture="views", price_bridges=False)
+            for name, display, plan in (
+                ("dm-osvp", "DM-OSVP", baselines.plan_dm_osvp),
+                ("ma-scvp", "MA-SCVP", baselines.plan_ma_scvp),
+            )
+        ),
         Method("ours-online", "Ours + online views", plan_ours, replans=True, online_views=True),
         Method("ours-paper", "Ours, paper's window (20)", plan_ours, replans=True, paper_window=True),
         Method("ours-no-replan", "Ours without replanning", plan_ours, replans=False),

@@ -316,6 +316,62 @@ def test_bridge_jumps_interpolates_only_the_jumps():
     np.testing.assert_allclose(qb[2:5, 3], [0.0875, 0.175, 0.2625])
 
 
+def test_chord_excursion_of_a_base_rotation_is_a_circle_against_its_chord(robot):
+    """Turning joint 1 alone by theta moves the camera on a circle of radius r about the base's
+    vertical axis: at t it is at angle t theta, its chord point at (1 - t) p_a + t p_b, so the
+    distance is r |exp(i t theta) - (1 - t) - t exp(i theta)|, the largest over t in _CHORD_T."""
+    from osvp_jax.path.joint_path import _CHORD_T, chord_excursion
+
+    q0 = np.asarray(robot.home, np.float64)
+    alpha, beta = np.array([-0.3, 0.0, 0.2]), np.array([0.0, 0.05, 0.8, 2.0])  # joint 1 of a, of b [rad]
+    cq = np.zeros((2, 4, 7))
+    cq[0, :3], cq[1] = q0, q0
+    cq[0, :3, 0] += alpha
+    cq[0, 3] = cq[0, 2]  # a padded fourth candidate
+    cq[1, :, 0] += beta
+    x = np.asarray(chord_excursion(robot, jnp.asarray(cq, jnp.float32)), np.float64)[0]
+    p = np.asarray(robot.camera_pose(jnp.asarray(cq[1, :2], jnp.float32)), np.float64)[:, :3, 3]
+    r = np.linalg.norm(p[1] - p[0]) / (2.0 * np.sin(0.025))  # the chord of 0.05 rad
+    t = np.asarray(_CHORD_T)[:, None, None]
+    theta = beta[None, :] - alpha[:, None]
+    want = r * np.abs(np.exp(1j * t * theta) - (1.0 - t) - t * np.exp(1j * theta)).max(0)
+    assert x.shape == (4, 4)
+    np.testing.assert_allclose(x[:3], want, atol=2e-5)  # float32 forward kinematics
+    assert np.all(x[:3, 0][alpha == 0.0] < 2e-5)  # no motion, no excursion
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_cheapest_branches_equals_brute_force(seed):
+    """The branch choice's Viterbi against every sequence of candidates, with the joint-step,
+    reconfiguration, unary and camera-excursion costs of select_branches."""
+    from osvp_jax.path import JointPathConfig
+    from osvp_jax.path.joint_path import cheapest_branches
+
+    rng = np.random.default_rng(seed)
+    K, C = 4, 3
+    cq = rng.uniform(-0.3, 0.3, (K, C, 7))
+    unary = rng.uniform(0.0, 0.5, (K, C)) * (rng.uniform(size=(K, C)) > 0.5)
+    excursion = rng.uniform(0.0, 0.01, (K - 1, C, C))
+    q_start = rng.uniform(-0.1, 0.1, 7)
+    config = JointPathConfig(max_joint_step=0.3, excursion_weight=300.0)
+
+    def step(a, b, x=None):
+        d = b - a
+        c = np.sum(d * d) + 100.0 * (np.abs(d).max() > 0.3)
+        return c if x is None else c + 300.0 * (np.abs(d).max() > 0.1) * x
+
+    def total(s):
+        c = step(q_start, cq[0, s[0]]) + sum(unary[i, s[i]] for i in range(K))
+        return c + sum(step(cq[i - 1, s[i - 1]], cq[i, s[i]], excursion[i - 1, s[i - 1], s[i]]) for i in range(1, K))
+
+    pick = cheapest_branches(cq, unary, q_start, config, excursion, bridge_step=0.1)
+    brute = min(itertools.product(range(C), repeat=K), key=total)
+    assert total(pick) == pytest.approx(total(brute), rel=1e-12)
+    assert sum(np.abs(np.diff(cq[np.arange(K), pick], axis=0)).max(1) > 0.1) >= 1  # the excursion counts here
+    unpriced = cheapest_branches(cq, unary, q_start, config)  # without it: the cost of select_branches before
+    assert total(unpriced) >= total(pick) - 1e-12
+
+
 def test_look_at_bridges_keep_the_camera_on_the_centre(robot):
     from osvp_jax.path import bridge_jumps, look_at_bridges
 

@@ -34,7 +34,12 @@ class JointPathConfig:
     branch_choice: bool = True  # pick each waypoint's IK branch by dynamic programming (see select_branches)
     n_branch_seeds: int = 16  # random seeds per waypoint for the branch choice (plus the views' solutions)
     max_joint_step: float = 0.3  # [rad] largest |q_i - q_{i-1}| accepted between waypoints
+    excursion_weight: float = 0.0  # [1/m] branch-choice cost per metre a bridged step's camera leaves its chord
     seed: int = 0
+
+    def __post_init__(self):
+        if not self.excursion_weight >= 0:
+            raise ValueError(f"JointPathConfig.excursion_weight must be >= 0 [1/m], got {self.excursion_weight}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -73,10 +78,13 @@ def solve_joint_path(
     weights: ik_core.IKWeights | None = None,
     q_hints=None,
     q_views=None,
+    bridge_step: float = 0.1,
 ) -> JointPath:
     """IK along the dense poses from q_start (7,) [rad]; q_hints (H, 7) are extra retry seeds; q_views
     (n_views, 7) the views' chosen IK solutions (at path.view_index): each pose is also solved from
-    the joint-space interpolation between its segment's two, a seed in the branch the order chose."""
+    the joint-space interpolation between its segment's two, a seed in the branch the order chose.
+    bridge_step [rad]: steps larger than this will be bridged (`bridge_jumps`); the branch choice
+    prices their camera excursion with `config.excursion_weight`."""
     weights = weights if weights is not None else ik_core.IKWeights(smoothness=0.01)
     dtype = robot.lower.dtype
     K = len(path)
@@ -148,7 +156,9 @@ def solve_joint_path(
             )
     if config.branch_choice:
         own = None if q_views is None else view_interpolated_seeds(path, q_views)
-        q, pos, rot, good = select_branches(robot, path, q_start, q, pos, rot, good, hints, config, retry_weights, own)
+        q, pos, rot, good = select_branches(
+            robot, path, q_start, q, pos, rot, good, hints, config, retry_weights, own, bridge_step
+        )
     step = jumps(q)
     success = good & (step <= config.max_joint_step)
     n_fail = int((~success).sum())
@@ -193,16 +203,23 @@ def branch_seeds(robot: Robot, hints: np.ndarray, config: JointPathConfig) -> np
     return np.concatenate([hints, rand])
 
 
-def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: JointPathConfig, weights, own=None):
+def select_branches(
+    robot, path, q_start, q, pos, rot, good, hints, config: JointPathConfig, weights, own=None, bridge_step=0.1
+):
     """Re-choose every waypoint's IK solution among several branches so that the whole path jumps least.
 
     Each pose is solved from the views' own solutions and `n_branch_seeds` random seeds at once
     (batched); the scan's solution is kept as one more candidate, so the result is never worse.
     Dynamic programming (Viterbi) then picks one candidate per waypoint minimizing
     sum_i ||q_i - q_{i-1}||^2 + 100 [max_j |q_ij - q_{i-1,j}| > max_joint_step] + 50 e_pos,i + 5 e_rot,i
+      + w_exc [max_j |q_ij - q_{i-1,j}| > bridge_step] x_i
     ([m], [rad]) from q_start: a branch that runs into a joint limit later is avoided early, and a pose
     missed by a few millimetres is preferred to a reconfiguration (a jump the robot would make by a
-    large detour). own (K, 7): one more seed per pose (its own, e.g. `view_interpolated_seeds`)."""
+    large detour). x_i [m] is how far the camera leaves the straight line between its two positions
+    while the arm moves linearly in joint space from q_{i-1} to q_i (`chord_excursion`): a branch
+    switch that would swing the camera away from the views is made where the arm can make it close
+    by (w_exc = config.excursion_weight; 0 leaves it out). own (K, 7): one more seed per pose (its
+    own, e.g. `view_interpolated_seeds`)."""
     K = len(q)
     dtype = robot.lower.dtype
     seeds = branch_seeds(robot, hints, config)
@@ -240,23 +257,62 @@ def select_branches(robot, path, q_start, q, pos, rot, good, hints, config: Join
         cpos = np.concatenate([cpos, np.asarray(r1.position_error, np.float64)[:K, None]], axis=1)
         crot = np.concatenate([crot, np.asarray(r1.rotation_error, np.float64)[:K, None]], axis=1)
 
-    def pair(a, b):  # (Ca, n), (Cb, n) -> (Ca, Cb)
-        d = b[None] - a[:, None]
-        return np.sum(d * d, -1) + 100.0 * (np.abs(d).max(-1) > config.max_joint_step)
-
+    excursion = None
+    if config.excursion_weight > 0:
+        excursion = np.asarray(chord_excursion(robot, jnp.asarray(padk(cq), dtype)), np.float64)[: K - 1]
     unary = np.where(cok, 0.0, 50.0 * cpos + 5.0 * crot)
-    cost = pair(np.asarray(q_start)[None], cq[0])[0] + unary[0]
-    back = np.zeros(cq.shape[:2], int)
+    pick = cheapest_branches(cq, unary, q_start, config, excursion, bridge_step)
+    r = np.arange(K)
+    return cq[r, pick], cpos[r, pick], crot[r, pick], cok[r, pick]
+
+
+def cheapest_branches(cq, unary, q_start, config: JointPathConfig, excursion=None, bridge_step=0.1) -> np.ndarray:
+    """The Viterbi of `select_branches`: cq (K, C, n) [rad] candidates, unary (K, C) their costs,
+    excursion (K - 1, C, C) [m] (`chord_excursion`; None: not priced) -> (K,) the chosen candidate
+    of each waypoint, minimizing the sum of unary and step costs from q_start (n,)."""
+    K, C = unary.shape
+
+    def step_cost(i):  # from waypoint i - 1 (rows) to i (columns); i = 0 starts from q_start
+        a = np.asarray(q_start)[None] if i == 0 else cq[i - 1]
+        d = cq[i][None] - a[:, None]
+        jump = np.abs(d).max(-1)
+        cost = np.sum(d * d, -1) + 100.0 * (jump > config.max_joint_step)
+        if excursion is not None and i > 0:
+            cost = cost + config.excursion_weight * (jump > bridge_step) * excursion[i - 1]
+        return cost
+
+    cost = step_cost(0)[0] + unary[0]
+    back = np.zeros((K, C), int)
     for i in range(1, K):
-        total = cost[:, None] + pair(cq[i - 1], cq[i])
+        total = cost[:, None] + step_cost(i)
         back[i] = np.argmin(total, axis=0)
-        cost = total[back[i], np.arange(cq.shape[1])] + unary[i]
+        cost = total[back[i], np.arange(C)] + unary[i]
     pick = np.zeros(K, int)
     pick[-1] = int(np.argmin(cost))
     for i in range(K - 1, 0, -1):
         pick[i - 1] = back[i, pick[i]]
-    r = np.arange(K)
-    return cq[r, pick], cpos[r, pick], crot[r, pick], cok[r, pick]
+    return pick
+
+
+_CHORD_T = (0.25, 0.5, 0.75)  # where along a step the camera's distance from its chord is taken
+
+
+@jax.jit
+def chord_excursion(robot: Robot, cq) -> jax.Array:
+    """cq (K, C, n) [rad]: C candidate configurations per waypoint -> (K - 1, C, C) [m]: for the
+    linear joint motion q(t) = (1 - t) a + t b from candidate a of waypoint i to candidate b of
+    waypoint i + 1, the largest distance ||p(q(t)) - ((1 - t) p(a) + t p(b))|| of the camera from
+    uniform motion along its chord, over t in _CHORD_T."""
+    t = jnp.asarray(_CHORD_T, cq.dtype)[:, None]
+
+    def one(ab):
+        a, b = ab  # (C, n), (C, n)
+        pa, pb = robot.camera_pose(a)[:, :3, 3], robot.camera_pose(b)[:, :3, 3]
+        p = robot.camera_pose(a[:, None, None] + t * (b[None, :, None] - a[:, None, None]))[..., :3, 3]
+        chord = pa[:, None, None] + t * (pb[None, :, None] - pa[:, None, None])
+        return jnp.linalg.norm(p - chord, axis=-1).max(-1)
+
+    return jax.lax.map(one, (cq[:-1], cq[1:]))
 
 
 def false_runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -298,6 +354,8 @@ __all__ = [
     "JointPathConfig",
     "branch_seeds",
     "bridge_jumps",
+    "cheapest_branches",
+    "chord_excursion",
     "count_jumps",
     "false_runs",
     "padded_hints",

@@ -78,7 +78,9 @@ def path_through_views(
             f"the {name} has {len(poses)} waypoints > max_waypoints={config.max_waypoints}; "
             "raise the interpolation spacing"
         )
-    joint_path = solve_joint_path(robot, poses, q_start, config.joint_path, q_hints=plan.q, q_views=plan.q)
+    joint_path = solve_joint_path(
+        robot, poses, q_start, config.joint_path, q_hints=plan.q, q_views=plan.q, bridge_step=config.max_bridge_step
+    )
     if not joint_path.ok:
         messages.append(f"{name} IK: {joint_path.message}")
     if joint_path.success.mean() < 0.5:
