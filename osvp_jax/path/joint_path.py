@@ -257,12 +257,13 @@ def select_branches(
         cpos = np.concatenate([cpos, np.asarray(r1.position_error, np.float64)[:K, None]], axis=1)
         crot = np.concatenate([crot, np.asarray(r1.rotation_error, np.float64)[:K, None]], axis=1)
 
-    excursion = None
-    if config.excursion_weight > 0:
-        excursion = np.asarray(chord_excursion(robot, jnp.asarray(padk(cq), dtype)), np.float64)[: K - 1]
     unary = np.where(cok, 0.0, 50.0 * cpos + 5.0 * crot)
-    pick = cheapest_branches(cq, unary, q_start, config, excursion, bridge_step)
+    pick = cheapest_branches(cq, unary, q_start, config)
     r = np.arange(K)
+    # the excursions only add to bridged steps: a path without one is also the cheapest with them
+    if config.excursion_weight > 0 and count_jumps(cq[r, pick], bridge_step) > 0:
+        excursion = np.asarray(chord_excursion(robot, jnp.asarray(padk(cq), dtype)), np.float64)[: K - 1]
+        pick = cheapest_branches(cq, unary, q_start, config, excursion, bridge_step)
     return cq[r, pick], cpos[r, pick], crot[r, pick], cok[r, pick]
 
 
