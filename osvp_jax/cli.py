@@ -129,7 +129,10 @@ def _trial_config(args):
     from osvp_jax.pipeline import PipelineConfig
 
     w, h = args.image
-    return TrialConfig(pipeline=dataclasses.replace(PipelineConfig(), image=(w, h), d_star=args.d_star))
+    pipeline = dataclasses.replace(PipelineConfig(), image=(w, h))
+    if args.d_star is not None:
+        pipeline = dataclasses.replace(pipeline, d_star=args.d_star)
+    return TrialConfig(pipeline=pipeline)
 
 
 def _image(text: str):
@@ -335,6 +338,20 @@ class _Lazy:
         return self._fn()
 
 
+def _d_star_option(parser: argparse.ArgumentParser) -> None:
+    """--d-star; its default (None) is the pipeline's d*, PipelineConfig.d_star, its one source."""
+    d_star = parser.add_argument(
+        "--d-star", type=_positive_float, metavar="M", help="standoff d* [m] (default: %(pipeline_d_star)s)"
+    )
+    d_star.pipeline_d_star = _Lazy(_pipeline_d_star)
+
+
+def _pipeline_d_star() -> str:
+    from osvp_jax.pipeline import PipelineConfig
+
+    return f"{PipelineConfig().d_star:g}"
+
+
 def _cache_option(parser: argparse.ArgumentParser, why: str) -> None:
     from osvp_jax.compile_cache import ENV, default_dir
 
@@ -411,9 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)"
     )
-    run.add_argument(
-        "--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)"
-    )
+    _d_star_option(run)
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--no-report", action="store_true", help="skip report.html (see `osvp-jax report`)")
     run.add_argument("--quiet", action="store_true", help="no progress output")
@@ -457,9 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument(
         "--image", type=_image, default=(160, 120), metavar="WxH", help="depth image size (default: 160x120)"
     )
-    bench.add_argument(
-        "--d-star", type=_positive_float, default=0.25, metavar="M", help="standoff d* [m] (default: 0.25)"
-    )
+    _d_star_option(bench)
     bench.add_argument(
         "--remeasure",
         action="store_true",

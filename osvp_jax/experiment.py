@@ -341,7 +341,8 @@ def run_trial(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     try:
-        scene = world.make_scene(obj)
+        # the simulated table stands where the planner is told it is (PerceptionConfig.table_height)
+        scene = world.make_scene(obj, world.SceneConfig(table_height=pipeline_config.perception.table_height))
         if out is not None and meshes:
             with files.atomic_path(out / "object_world.ply") as tmp:
                 scene.object_mesh_world.export(tmp)

@@ -13,12 +13,12 @@ def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, sq, 1.0)), 0.0)
 
 
-def safe_normalize(v: jax.Array, min_sq: float | None = None) -> jax.Array:
-    """v / ||v|| along the last axis; 0 (with a zero, finite gradient) where ||v||^2 <= min_sq
+def safe_normalize(v: jax.Array, min_sq: float | None = None, fallback: jax.Array | float = 0.0) -> jax.Array:
+    """v / ||v|| along the last axis; `fallback` (with a zero, finite gradient) where ||v||^2 <= min_sq
     (default: the dtype's smallest normal number) (double-where)."""
     sq = jnp.sum(jnp.square(v), axis=-1, keepdims=True)
     ok = sq > (jnp.finfo(v.dtype).tiny if min_sq is None else min_sq)
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
+    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), fallback)
 
 
 __all__ = ["safe_norm", "safe_normalize"]

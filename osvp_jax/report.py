@@ -48,10 +48,11 @@ def path_errors(run: RunFolder) -> dict | None:
     true object, or None without it."""
     if run.object_mesh is None:
         return None
+    from osvp_jax.pipeline import PipelineConfig
     from osvp_jax.world import GroundTruth
 
     gt = GroundTruth(run.object_mesh)
-    d_star = float(run.metrics.get("d_star_m") or 0.25)
+    d_star = float(run.metrics.get("d_star_m") or PipelineConfig().d_star)  # runs that predate the field
     out = {}
     for name, T in (("initial", run.T_initial), ("executed", run.T_world_cam)):
         out[name] = {

@@ -75,6 +75,19 @@ def test_run_and_bench_help_and_bad_arguments(capsys, tmp_path):
     assert "nbv" in capsys.readouterr().err
 
 
+def test_d_star_defaults_to_the_pipelines(capsys):
+    from osvp_jax.pipeline import PipelineConfig
+
+    d_star = PipelineConfig().d_star
+    for cmd in ("run", "bench"):
+        with pytest.raises(SystemExit):
+            cli.main([cmd, "--help"])
+        assert f"(default: {d_star:g})" in capsys.readouterr().out
+        parser = cli.build_parser()
+        assert cli._trial_config(parser.parse_args([cmd])).pipeline.d_star == d_star
+        assert cli._trial_config(parser.parse_args([cmd, "--d-star", "0.3"])).pipeline.d_star == 0.3
+
+
 def test_bad_input_through_the_command_line_is_one_line_never_a_traceback(tmp_path):
     """Each case in its own `osvp-jax` process (run at once): a non-zero exit, the argument or file
     named on the last line of stderr, no traceback."""

@@ -24,6 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from osvp_jax.numerics import safe_normalize
+
 
 @dataclasses.dataclass(frozen=True)
 class InterpolationConfig:
@@ -67,10 +69,8 @@ class PosePath:
 
 
 def _normalize(v, fallback):
-    """v / |v|, or `fallback` where |v| ~ 0 (double where: finite values and gradients)."""
-    sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = sq > 1e-18
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, sq, 1.0)), fallback)
+    """v / |v|, or `fallback` where |v|^2 <= 1e-18 (finite values and gradients)."""
+    return safe_normalize(v, 1e-18, fallback)
 
 
 def interpolate_pose(T_a, T_b, center, t, exact_endpoints: bool = True):

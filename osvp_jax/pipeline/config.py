@@ -124,7 +124,7 @@ class PipelineConfig:
     interpolation: InterpolationConfig = InterpolationConfig(spacing=0.01)
     join: str = "slerp"  # views joined by SLERP about the centre, or "straight" segments (the baselines')
     capture: str = "video"  # frames along the path, or at the "views" only (the baselines' images)
-    # branch switches priced by the camera's excursion (300 / m, chosen on seeds 0-1: benchmarks/README.md)
+    # the path IK, whose branch choice prices each bridged step's camera excursion at 300 per m
     joint_path: JointPathConfig = JointPathConfig(excursion_weight=300.0)
     execution: ExecutionConfig = ExecutionConfig()
     prior_voxel: float = 0.006  # [m] voxels of M_p for the planner's surface points

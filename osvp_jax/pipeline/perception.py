@@ -144,7 +144,7 @@ def prior_from_map(
         dot = np.einsum("ij,ij->i", nrm, n_face)
         nrm = np.where((dot < 0.3)[:, None], n_face, nrm)
         # a degenerate marching-cubes face has a zero normal (trimesh), as has a voxel where grad phi
-        # vanishes: such points have no direction to be seen from (bunny and armadillo, seed 1, failed)
+        # vanishes: such points have no direction to be seen from, and are dropped
         unit = np.linalg.norm(nrm, axis=1) > 0.5
         pts, nrm = pts[unit], nrm[unit]
     if table_height is not None:

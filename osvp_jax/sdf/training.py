@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from osvp_jax.numerics import safe_norm
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, sdf
 
 BIG = 1.0e3  # "no back surface" [m]
@@ -230,7 +231,7 @@ def sdf_losses(phi, grad, b, mask, lp: LossParams, offset=None, cfg: SampleConfi
     trunc_loss = lp.trunc_weight * jnp.abs(phi - b)
     loss = jnp.where(free, free_loss, trunc_loss)
     gsq = jnp.sum(grad * grad, axis=-1)
-    gnorm = jnp.sqrt(jnp.where(gsq > 0, gsq, 1.0)) * (gsq > 0)
+    gnorm = safe_norm(grad)
     loss = loss + jnp.where(ab > lp.eik_apply_dist, lp.eik_weight * jnp.abs(gnorm - 1.0), 0.0)
     if cfg is not None and cfg.grad_loss and offset is not None:
         osq = jnp.sum(offset * offset, axis=-1)
