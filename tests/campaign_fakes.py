@@ -60,16 +60,18 @@ def fake_trial(
 
 
 def main(argv: list[str]) -> None:
-    """`python -m tests.campaign_fakes OUT SLEEP_S`: the test campaign of tests/test_campaign.py
-    (objects a, b; 3 methods; 3 trials) on fake trials that take SLEEP_S each, into OUT."""
+    """`python -m tests.campaign_fakes OUT SLEEP_S [WORKERS]`: the test campaign of tests/test_campaign.py
+    (objects a, b; 3 methods; 3 trials) on fake trials that take SLEEP_S each, into OUT, in the
+    process itself or with WORKERS worker processes."""
     import functools
     import sys
 
     from osvp_jax.campaign import run_campaign
 
-    out, sleep_s = argv
+    out, sleep_s, *rest = argv
+    workers = int(rest[0]) if rest else 1
     trial = functools.partial(fake_trial, sleep_s=float(sleep_s))
-    run_campaign(["a", "b"], ["ours", "dm-osvp", "ma-scvp"], 3, out, trial, progress=False)
+    run_campaign(["a", "b"], ["ours", "dm-osvp", "ma-scvp"], 3, out, trial, progress=False, workers=workers, devices=[])
     sys.stdout.write("complete\n")
 
 

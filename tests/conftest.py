@@ -69,7 +69,26 @@ def cli_run(out: Path, cache: Path, *extra: str) -> subprocess.CompletedProcess:
 def sphere_run(tmp_path_factory) -> tuple[Path, Path]:
     """One small finished run (all outputs: metrics, trajectory, meshes, plots, report.html) made by
     the CLI with an empty compilation cache it fills: (its folder, the cache folder). Shared by the
-    determinism, report and replay tests."""
+    determinism, report, replay and end-to-end tests."""
     root = tmp_path_factory.mktemp("sphere_run")
     cli_run(root / "run", root / "cache")
     return root / "run", root / "cache"
+
+
+# Under pytest-xdist (the README's test command runs `-n auto --dist loadgroup`): each test module runs
+# on one worker, so its module fixtures are built once, and the modules that share the session fixture
+# `sphere_run` run on the same one; the README's examples need no fixture and spread over the workers.
+# The longest groups start first (on the 2-core CPU: 330-650 s each against 150 s or less), so that
+# the workers finish close together.
+SHARE_SPHERE_RUN = ("test_compile_cache.py", "test_report_replay.py", "test_pipeline_e2e.py")
+SPREAD = ("test_readme.py",)
+LONGEST_FIRST = (*SHARE_SPHERE_RUN, "test_notebooks.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.path.name
+        if name not in SPREAD:
+            item.add_marker(pytest.mark.xdist_group("sphere_run" if name in SHARE_SPHERE_RUN else name))
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST + SPREAD)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each module keeps its order

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import re
 import statistics
 
@@ -407,3 +408,59 @@ def test_a_campaign_killed_at_random_moments_resumes_to_the_same_results(referen
     assert data_lines(out) == data_lines(ref_out)
     assert (out / "table.md").read_text() == (ref_out / "table.md").read_text()
     assert (out / "summary.json").read_text() == (ref_out / "summary.json").read_text()
+
+
+def _children(pid: int) -> set[int]:
+    """The ids of the processes whose parent is `pid` (from /proc)."""
+    from pathlib import Path
+
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the process ended meanwhile
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+def _running(pid: int) -> bool:
+    """Whether process `pid` exists and is not a zombie (ended, not yet reaped)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc to find the worker processes")
+def test_workers_end_when_the_campaign_process_is_killed(tmp_path):
+    """SIGKILL the parent of a two-worker campaign while its workers are inside 60 s trials: the
+    workers end within seconds (they do not finish their trials as orphans)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "tests.campaign_fakes", str(tmp_path / "out"), "60", "2"]
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while len(children := _children(proc.pid)) < 3 and time.monotonic() < deadline:  # 2 workers + the
+            time.sleep(0.2)  # resource tracker
+        assert len(children) >= 3, f"the campaign started {len(children)} child processes, expected 2 workers and more"
+        time.sleep(2.0)  # the workers are inside their first trials
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 20
+        while (alive := {c for c in children if _running(c)}) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        for c in alive:  # clean up before failing
+            os.kill(c, signal.SIGKILL)
+        assert not alive, f"{len(alive)} worker processes outlived the campaign process by 20 s"
+    finally:
+        if proc.poll() is None:
+            proc.kill()

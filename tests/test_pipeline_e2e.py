@@ -11,18 +11,17 @@ from osvp_jax import cli, experiment, metrics, world
 
 
 @pytest.fixture(scope="module")
-def sphere_runs(tmp_path_factory):
-    """ours through the CLI (64x48 frames) and dm-osvp through run_trial, both on the sphere, seed 0."""
-    out = tmp_path_factory.mktemp("run_ours")
-    rc = cli.main(["run", "--object", "sphere", "--seed", "0", "--image", "64x48", "--out", str(out), "--quiet"])
+def sphere_runs(sphere_run):
+    """ours through the CLI (64x48 frames: the shared `sphere_run`, which succeeded) and dm-osvp
+    through run_trial, both on the sphere, seed 0."""
+    out, _ = sphere_run
     config = cli._trial_config(cli.build_parser().parse_args(["run", "--image", "64x48"]))
     dm = experiment.run_trial("sphere", "dm-osvp", 0, None, config, plots=False)
-    return rc, out, dm
+    return out, dm
 
 
 def test_run_writes_every_output(sphere_runs):
-    rc, out, _ = sphere_runs
-    assert rc == 0
+    out, _ = sphere_runs
     for name in (
         "metrics.json",
         "trajectory.npz",
@@ -63,7 +62,7 @@ def test_run_writes_every_output(sphere_runs):
 def test_bench_remeasure_recomputes_the_path_metrics(sphere_runs, tmp_path):
     from osvp_jax import campaign
 
-    _, out, _ = sphere_runs
+    out, _ = sphere_runs
     m = json.loads((out / "metrics.json").read_text())
     wrong = {**{k: m[k] for k in experiment.METRIC_KEYS}, "mde_m": 1.0, "moe": 1.0, "clearance_m": float("nan")}
     campaign.rewrite_results(tmp_path, [campaign.make_row("sphere", "ours", 0, {"status": "ok", **wrong})])
@@ -80,7 +79,7 @@ def test_bench_remeasure_recomputes_the_path_metrics(sphere_runs, tmp_path):
 
 
 def test_metrics_are_finite_and_in_range(sphere_runs):
-    _, out, _ = sphere_runs
+    out, _ = sphere_runs
     m = json.loads((out / "metrics.json").read_text())
     assert 0.0 <= m["coverage"] <= 1.0
     assert m["mde_m"] >= 0 and m["moe"] >= 0 and m["moe"] <= 2.0
@@ -98,7 +97,7 @@ def test_ours_beats_dm_osvp_on_the_sphere(sphere_runs):
     (estimated) centre, and on a sphere the surface normal at any camera position points there, so
     the baseline's orientation is exact by construction. Ours must look along the normal on most of
     its path instead (the mean also holds the reconfiguration moves between IK branches)."""
-    _, out, dm = sphere_runs
+    out, dm = sphere_runs
     ours = json.loads((out / "metrics.json").read_text())
     assert dm.status == "ok", dm.reason
     assert ours["mde_m"] < dm.metrics["mde_m"]

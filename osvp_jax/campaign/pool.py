@@ -8,10 +8,12 @@ import contextlib
 import hashlib
 import math
 import multiprocessing
+import multiprocessing.connection
 import os
 import re
 import shutil
 import subprocess
+import threading
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
@@ -72,8 +74,23 @@ def detect_gpus() -> list[str]:
     return [str(i) for i in range(sum(line.startswith("GPU ") for line in out.splitlines()))]
 
 
+def _exit_with_parent() -> None:
+    """In a worker: end this process as soon as the campaign process that started it is gone (killed,
+    or ended without shutting the pool down), so that no orphan goes on running an unrecorded trial."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])  # ready when the parent has exited
+        os._exit(1)
+
+    threading.Thread(target=watch, name="osvp-jax-parent-watch", daemon=True).start()
+
+
 def _worker_init(counter, devices: tuple[str, ...], cache_dir: str | None, mem_fraction: float | None) -> None:
-    """Runs first in every worker: take an index, pin the GPU, share the compilation cache."""
+    """Runs first in every worker: watch the parent, take an index, pin the GPU, share the compilation cache."""
+    _exit_with_parent()
     with counter.get_lock():
         index = counter.value
         counter.value += 1
