@@ -55,11 +55,8 @@ class ExecutionConfig:
     max_waypoint_step: float = 0.3  # [rad] longest joint step between two waypoints of a chunk (continuity check)
     safety_rounds: int = 4  # replanning rounds for a chunk that fails its check, before the robot stops
     safety_weight_scale: float = 10.0  # the collision, table, tension and curvature weights x this in those rounds
-    # [rad] the robot moves along the joint-space line between waypoints; a longer step is executed in
-    # pieces this small, whose poses are executed poses (frames, metrics); None: waypoints only
-    interpolation_step: float | None = 0.05
-    # [m] a step whose camera travel exceeds 1.5x this is cut into pieces of about this length
-    pose_spacing: float | None = 0.01
+    interpolation_step: float | None = 0.05  # [rad] longer joint steps run in executed pieces this small; None: none
+    pose_spacing: float | None = 0.01  # [m] a step whose camera travels over 1.5x this is cut into such pieces
 
     @classmethod
     def paper(cls, **changes) -> ExecutionConfig:

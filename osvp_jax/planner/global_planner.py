@@ -35,9 +35,7 @@ class PlannerConfig:
     cover_time_limit: float = 10.0  # [s] HiGHS limit; the incumbent is returned after it
     exact_max: int = EXACT_MAX  # Held-Karp up to this many views, the 2-opt/Or-opt heuristic above
     obstacle_radius: float | None = None  # [m] sphere the edge costs avoid; None: the prior's radius
-    # [m/rad] joint-space distance between consecutive views' IK solutions added to the edge cost, the
-    # order and each view's solution chosen together (ordering.joint_aware_path); None: Cartesian only
-    joint_weight: float | None = 0.1
+    joint_weight: float | None = 0.1  # [m/rad] IK-solution distance in the edge cost (joint_aware_path); None: none
     reach_samples: int = 8  # interior poses per arc checked by the IK for the order (0: no check)
     reach_penalty: float = 2.0  # [m] added to an arc's edge cost per unit of its poses out of reach
 

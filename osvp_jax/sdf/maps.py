@@ -52,11 +52,7 @@ class ScheduleConfig:
     max_keyframes: int = 16  # keyframe slots of the replay window
     steps_keyframe: int = 60  # steps after a new keyframe
     steps_frame: int = 10  # steps after an ordinary frame
-    # Step budget of one OnlineMap.update: None runs every step a frame asks for at once (the frame's
-    # steps_keyframe or steps_frame); n runs at most n and carries the rest over to the next updates
-    # (and to OnlineMap.train / catch_up), so a keyframe's extra steps are spread over the frames after
-    # it and every update's latency is bounded (iSDF trains continuously beside the stream instead).
-    max_steps_per_update: int | None = None
+    max_steps_per_update: int | None = None  # steps of one update at most, the rest carried over; None: all at once
     keyframe_rays: int = 400  # test rays of the keyframe check
     keyframe_tol: float = 0.12  # relative depth error counted as "explained"
     keyframe_fraction: float = 0.65  # keyframe if fewer than this fraction is explained

@@ -40,10 +40,7 @@ class NetworkConfig:
     input_scale: float = 0.4  # x_local = (x - center) * input_scale (x in m)
     beta: float = 100.0  # softplus sharpness
     output_scale: float = 0.14  # SDF = output_scale * network output [m]
-    # "bfloat16": the hidden layers' matmuls take bfloat16 inputs and weights and accumulate and return
-    # float32 (mixed precision, for fast queries on GPUs; biases, activations and the output layer stay
-    # float32). None: every matmul in the parameters' dtype. Same parameters either way.
-    matmul_dtype: str | None = None
+    matmul_dtype: str | None = None  # "bfloat16": hidden matmuls in bfloat16, accumulated in float32; None: as stored
 
     def __post_init__(self):
         if self.matmul_dtype not in (None, "bfloat16"):
