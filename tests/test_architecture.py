@@ -16,6 +16,7 @@ RANK = {
     "osvp_jax.plots": 0,
     "osvp_jax.compile_cache": 0,
     "osvp_jax.numerics": 0,
+    "osvp_jax.defaults": 0,
     "osvp_jax.world": 1,
     "osvp_jax.sdf": 2,
     "osvp_jax.ik": 2,
@@ -127,3 +128,30 @@ def test_no_module_imports_another_modules_private_names(name, path):
         if a.name.startswith("_") and a.name != "__version__"
     ]
     assert not private, f"{name} imports private names: {private}"
+
+
+def test_one_source_for_d_star_and_table_height():
+    """Every stage's default standoff and table height is `osvp_jax.defaults`' (issue 23)."""
+    import inspect
+
+    from osvp_jax import defaults, pipeline, planner, replan, world
+    from osvp_jax.pipeline import online_views
+
+    d_stars = {
+        "PipelineConfig.d_star": pipeline.PipelineConfig().d_star,
+        "ViewSpaceConfig.standoff": planner.ViewSpaceConfig().standoff,
+        "ReplanParams.d_star": replan.ReplanParams().d_star,
+        "path_errors(d_star)": inspect.signature(replan.path_errors).parameters["d_star"].default,
+    }
+    heights = {
+        "PerceptionConfig.table_height": pipeline.PerceptionConfig().table_height,
+        "ViewSpaceConfig.table_height": planner.ViewSpaceConfig().table_height,
+        "ReplanParams.table_height": replan.ReplanParams().table_height,
+        "SceneConfig.table_height": world.SceneConfig().table_height,
+        "execute_path(table_height)": inspect.signature(pipeline.execute_path).parameters["table_height"].default,
+        "surface_estimate(table_height)": inspect.signature(online_views.surface_estimate)
+        .parameters["table_height"]
+        .default,
+    }
+    assert all(v == defaults.D_STAR for v in d_stars.values()), d_stars
+    assert all(v == defaults.TABLE_HEIGHT for v in heights.values()), heights

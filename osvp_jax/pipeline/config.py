@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from osvp_jax.defaults import D_STAR, TABLE_HEIGHT
 from osvp_jax.losses import GrooveParams
 from osvp_jax.path import BridgeConfig, InterpolationConfig, JointPathConfig
 from osvp_jax.planner import PlannerConfig, ViewSpaceConfig
@@ -16,7 +17,7 @@ class PerceptionConfig:
     """How the planner finds the object in the first frame (no ground truth: the table plane is known
     work-cell geometry, the robot's own spheres are known from its model)."""
 
-    table_height: float = 0.0  # [m] z of the table top
+    table_height: float = TABLE_HEIGHT  # [m] z of the table top
     above_table: float = 0.004  # [m] points closer to the table are table
     self_margin: float = 0.01  # [m] points within a robot sphere + this are the robot itself
     cluster_radius: float = 0.015  # [m] neighbours closer than this belong to one cluster
@@ -111,7 +112,7 @@ class OnlineViewsConfig:
 class PipelineConfig:
     """Everything one run needs. `image` is (width, height) of the depth frames the planner asks for."""
 
-    d_star: float = 0.25  # [m] standoff, shared by the view space, the replanner and the metrics
+    d_star: float = D_STAR  # [m] standoff, shared by the view space, the replanner and the metrics
     image: tuple[int, int] = (160, 120)
     sdf: MapConfig = dataclasses.field(default_factory=cpu_preset)
     perception: PerceptionConfig = PerceptionConfig()

@@ -38,6 +38,7 @@ import numpy as np
 
 from kinematics import fk
 from kinematics.model import Robot
+from osvp_jax.defaults import TABLE_HEIGHT
 from osvp_jax.frames import Frame
 from osvp_jax.pipeline.blend import current_surface, surface_box, surface_sdf
 from osvp_jax.pipeline.config import ExecutionConfig
@@ -267,7 +268,7 @@ def execute_path(
     config: ExecutionConfig,
     *,
     d_star: float,
-    table_height: float = 0.0,
+    table_height: float = TABLE_HEIGHT,
     replan: bool = True,
     capture_at: np.ndarray | None = None,
     t0: float = 0.0,

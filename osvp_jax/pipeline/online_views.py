@@ -36,6 +36,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from kinematics.model import Robot
+from osvp_jax.defaults import TABLE_HEIGHT
 from osvp_jax.frames import Frame
 from osvp_jax.pipeline.config import OnlineViewsConfig, PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
@@ -112,7 +113,7 @@ def surface_estimate(
     frames: list[Frame],
     config: OnlineViewsConfig,
     carve_margin: float = 0.015,
-    table_height: float = 0.0,
+    table_height: float = TABLE_HEIGHT,
     map_phi: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> SurfaceEstimate:
     """S and its estimated coverage (module docstring) from the observed points and their normals,

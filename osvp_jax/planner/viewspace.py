@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 
 from kinematics.model import Robot
 from osvp_jax import ik
+from osvp_jax.defaults import D_STAR, TABLE_HEIGHT
 from osvp_jax.planner.prior import Prior, signed_distance
 
 SOURCE_SURFACE, SOURCE_SPHERE, SOURCE_INITIAL = 0, 1, 2
@@ -27,12 +28,12 @@ SOURCE_SURFACE, SOURCE_SPHERE, SOURCE_INITIAL = 0, 1, 2
 class ViewSpaceConfig:
     """Candidate generation and reachability settings (static)."""
 
-    standoff: float = 0.25  # d* [m], shared with the replanner and the metrics
+    standoff: float = D_STAR  # d* [m], shared with the replanner and the metrics
     n_surface_views: int = 96  # normal-offset candidates (farthest-point subsample of P_surf)
     n_sphere_views: int = 48  # (hemi)sphere candidates around the centre; 0 for none
     hemisphere: bool = True  # sphere candidates only above the centre
     sphere_radius: float | None = None  # [m]; None: standoff + the prior's radius
-    table_height: float = 0.0  # [m]
+    table_height: float = TABLE_HEIGHT  # [m] z of the table top
     min_camera_height: float = 0.05  # camera at least this far above the table [m]
     collision_margin: float = 0.01  # clearance of every robot sphere [m]
     n_seeds: int = 8  # IK seeds per candidate (home + random)

@@ -31,6 +31,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from kinematics import fk
 from kinematics.model import Robot
+from osvp_jax.defaults import D_STAR, TABLE_HEIGHT
 from osvp_jax.losses import GrooveParams, SwampParams, groove, soft_exp, swamp
 from osvp_jax.numerics import safe_norm, safe_normalize
 
@@ -67,12 +68,12 @@ class ReplanParams:
     """
 
     weights: Weights = Weights()
-    d_star: float | jax.Array = 0.25
+    d_star: float | jax.Array = D_STAR
     groove_dist: GrooveParams = GrooveParams()
     groove_orient: GrooveParams = GrooveParams()
     swamp: SwampParams = SwampParams()
     tau: float | jax.Array = 0.01
-    table_height: float | jax.Array = 0.0
+    table_height: float | jax.Array = TABLE_HEIGHT
     eps_pos: float | jax.Array = 0.002
     damping: float | jax.Array = 1e-3
     bound_center: jax.Array = dataclasses.field(default_factory=lambda: np.zeros(3, np.float32))

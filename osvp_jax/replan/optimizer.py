@@ -32,6 +32,7 @@ import optax
 
 from kinematics import check_q, fk, jacobians
 from kinematics.model import Robot
+from osvp_jax.defaults import D_STAR
 from osvp_jax.replan import window as win_ops
 from osvp_jax.replan.analytic_sdf import as_sdf
 from osvp_jax.replan.energies import (
@@ -232,7 +233,7 @@ def _make_step(config: ReplanConfig, optimizer: optax.GradientTransformation):
     return step
 
 
-def path_errors(q_path, sdf, robot: Robot, d_star=0.25):
+def path_errors(q_path, sdf, robot: Robot, d_star=D_STAR):
     """e_dist (N,) [m] and e_orient (N,) of Eqs. (3) and (5) at every waypoint of q_path (N, n_dof)."""
     ctx = Context(sdf, robot, ReplanParams(d_star=d_star), EnergyConfig())
     e_dist, e_orient, _, _ = camera_errors(ctx, q_path)
@@ -388,7 +389,7 @@ def make_replanner(config: ReplanConfig = ReplanConfig(), optimizer: optax.Gradi
     step.jitted, step_batched.jitted = step_jit, step_batched_jit  # exposed for compile-count checks
     run.jitted, run_batched.jitted = run_jit, run_batched_jit
 
-    def errors(q_path, sdf, robot, d_star=0.25):
+    def errors(q_path, sdf, robot, d_star=D_STAR):
         return path_errors_jit(jnp.asarray(q_path, robot.lower.dtype), as_sdf(sdf), robot, d_star)
 
     return Replanner(config, optimizer, init, step, step_batched, run, run_batched, errors)

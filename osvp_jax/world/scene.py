@@ -33,6 +33,7 @@ import mujoco
 import numpy as np
 
 import kinematics
+from osvp_jax.defaults import TABLE_HEIGHT
 from osvp_jax.world.objects import WorldObject, load_object
 
 GROUP_OBJECT = 0
@@ -47,7 +48,7 @@ _ROBOT_GEOMS = ("spheres", "capsules", "none")
 class SceneConfig:
     """Layout of the work cell (m); see the module docstring."""
 
-    table_height: float = 0.0  # z of the table top [m]; 0: the robot's mounting plane (base at z = 0)
+    table_height: float = TABLE_HEIGHT  # z of the table top [m]; 0: the robot's mounting plane (base at z = 0)
     object_xy: tuple[float, float] = (0.55, 0.0)  # where the object's bottom centre stands [m]
     table_min_xy: tuple[float, float] = (-0.4, -0.7)  # table top corners [m]
     table_max_xy: tuple[float, float] = (1.0, 0.7)
