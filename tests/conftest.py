@@ -78,8 +78,8 @@ def sphere_run(tmp_path_factory) -> tuple[Path, Path]:
 # Under pytest-xdist (the README's test command runs `-n auto --dist loadgroup`): each test module runs
 # on one worker, so its module fixtures are built once, and the modules that share the session fixture
 # `sphere_run` run on the same one; the README's examples need no fixture and spread over the workers.
-# The longest groups start first (on the 2-core CPU: 330-650 s each against 150 s or less), so that
-# the workers finish close together.
+# The longest groups start first (on the 2-core CPU the sphere_run group and the notebooks take 5-12 min
+# each, every other module 2.5 min or less), so that the workers finish close together.
 SHARE_SPHERE_RUN = ("test_compile_cache.py", "test_report_replay.py", "test_pipeline_e2e.py")
 SPREAD = ("test_readme.py",)
 LONGEST_FIRST = (*SHARE_SPHERE_RUN, "test_notebooks.py")
