@@ -410,28 +410,25 @@ def test_a_campaign_killed_at_random_moments_resumes_to_the_same_results(referen
     assert (out / "summary.json").read_text() == (ref_out / "summary.json").read_text()
 
 
-def _children(pid: int) -> set[int]:
-    """The ids of the processes whose parent is `pid` (from /proc)."""
-    from pathlib import Path
+def _stat_fields(pid) -> list[str]:
+    """The fields of /proc/<pid>/stat after the command name (state, parent id, ...); [] if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return []
 
-    out = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:  # the process ended meanwhile
-            continue
-        if int(fields[1]) == pid:
-            out.add(int(stat.parent.name))
-    return out
+
+def _children(pid: int) -> set[int]:
+    """The ids of the processes whose parent is `pid`."""
+    ids = (entry for entry in os.listdir("/proc") if entry.isdigit())
+    return {int(c) for c in ids if (fields := _stat_fields(c)) and int(fields[1]) == pid}
 
 
 def _running(pid: int) -> bool:
     """Whether process `pid` exists and is not a zombie (ended, not yet reaped)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
+    fields = _stat_fields(pid)
+    return bool(fields) and fields[0] != "Z"
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs /proc to find the worker processes")
