@@ -242,6 +242,37 @@ def test_free_space_carving_drops_only_points_the_rays_passed():
     assert carving.add(frame) == 0 and carving.free.sum() == 1  # counted once
 
 
+def test_free_space_carving_drops_prior_points_on_the_table_the_frame_saw():
+    # a camera 0.5 m above the table (z = 0) looking down; a box 0.1 m tall fills the image's left half
+    k = Intrinsics.realsense_d435(64, 48)
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.0, 0.0, 0.5]
+    depth = np.full((48, 64), 0.5, np.float32)
+    depth[:, :32] = 0.4
+    frame = Frame(depth=depth, intrinsics=k, T_world_cam=T)
+    x = 0.05  # image right half (u > cx): world x > 0, the table
+    pts = np.array(
+        [
+            [x, 0.0, 0.0],  # on the table top where the table was seen: carved with the table rule only
+            [x, 0.0, 0.01],  # 1 cm above it, within the margin: carved with the table rule only
+            [x, 0.0, 0.05],  # 5 cm above it: carved by either rule (the ray passed it)
+            [x, 0.0, -0.03],  # 3 cm below the table top, past the margin: kept
+            [-x, 0.0, 0.1],  # on the box's top: kept
+            [-x, 0.0, 0.0],  # the box's base, hidden under it: kept
+        ]
+    )
+    plain = FreeSpaceCarving(pts, margin=0.015)
+    plain.add(frame)
+    np.testing.assert_array_equal(plain.free, [False, False, True, False, False, False])
+    table = FreeSpaceCarving(pts, margin=0.015, table_height=0.0)
+    assert table.add(frame) == 3
+    np.testing.assert_array_equal(table.free, [True, True, True, False, False, False])
+    lowered = FreeSpaceCarving(pts, margin=0.015, table_height=-0.1)  # the table 10 cm lower: no ray ends on it
+    lowered.add(frame)
+    np.testing.assert_array_equal(lowered.free, plain.free)
+
+
 def test_configs_name_the_bad_field():
     from osvp_jax.path import BridgeConfig
     from osvp_jax.pipeline import PipelineConfig

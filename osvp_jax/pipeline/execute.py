@@ -302,7 +302,7 @@ def execute_path(
     rp = replanner_for(rc, config.max_gradient_norm) if replan else None
     state = None
 
-    carving = FreeSpaceCarving(prior_surface[0], config.carve_margin)
+    carving = FreeSpaceCarving(prior_surface[0], config.carve_margin, table_height)
 
     def current_sdf():
         kept = ~carving.free

@@ -99,8 +99,8 @@ def footprint(points: np.ndarray, table_height: float, base_height: float, spaci
     return np.concatenate([inside, np.full((len(inside), 1), table_height)], axis=1)
 
 
-def _carved(points: np.ndarray, frames: list[Frame], margin: float) -> np.ndarray:
-    carving = FreeSpaceCarving(points, margin)
+def _carved(points: np.ndarray, frames: list[Frame], margin: float, table_height: float | None = None) -> np.ndarray:
+    carving = FreeSpaceCarving(points, margin, table_height)
     for frame in frames:
         carving.add(frame)
     return carving.free
@@ -129,7 +129,7 @@ def surface_estimate(
         return np.isfinite(tree.query(points, distance_upper_bound=radius)[0])
 
     prior_p, prior_n = (np.asarray(a, np.float64).reshape(-1, 3) for a in prior_surface)
-    keep = ~_carved(prior_p, frames, carve_margin) & ~near_observed(prior_p, config.observed_radius)
+    keep = ~_carved(prior_p, frames, carve_margin, table_height) & ~near_observed(prior_p, config.observed_radius)
     if map_phi is not None and keep.any():
         keep[keep] &= np.asarray(map_phi(prior_p[keep])) >= -config.observed_radius
     front_p = front_n = np.zeros((0, 3))
@@ -139,7 +139,7 @@ def surface_estimate(
         c, n = c[first], n[first]
         band = near_observed(c, config.frontier_reach) & ~near_observed(c, config.observed_radius)
         band &= c[:, 2] > table_height + config.voxel  # not the map's guess into the table
-        band[band] &= ~_carved(c[band], frames, carve_margin)
+        band[band] &= ~_carved(c[band], frames, carve_margin, table_height)
         front_p, front_n = c[band], n[band]
     surface = np.concatenate([obs_p, prior_p[keep], front_p])
     base_p = footprint(surface, table_height, config.base_height, config.voxel)

@@ -176,11 +176,20 @@ class FreeSpaceCarving:
     measured a depth beyond it by more than `margin` [m] lies on a ray that passed through it (space
     carving). M_p guesses the unseen back of the object; where that guess stands in front of the real
     surface, observed points are too far from it to replace it (current_surface's replace_radius),
-    and the replanner would keep the camera at d* from a phantom surface."""
+    and the replanner would keep the camera at d* from a phantom surface.
 
-    def __init__(self, points: np.ndarray, margin: float = 0.015):
+    With `table_height` [m] given, a point whose pixel saw the table (its ray ended less than
+    `above_table` [m] above it) is carved too when it lies no more than `margin` past that end: a
+    prior point on the table top, which the depth-beyond rule can never remove, since every ray
+    through it ends on the table at its own depth."""
+
+    def __init__(
+        self, points: np.ndarray, margin: float = 0.015, table_height: float | None = None, above_table: float = 0.004
+    ):
         self.points = np.asarray(points, np.float64).reshape(-1, 3)
         self.margin = float(margin)
+        self.table_height = None if table_height is None else float(table_height)
+        self.above_table = float(above_table)
         self.free = np.zeros(len(self.points), bool)
 
     def add(self, frame: Frame) -> int:
@@ -191,9 +200,17 @@ class FreeSpaceCarving:
         z = p[:, 2]
         u, v = (np.round(x).astype(np.int64) for x in k.project(p))
         inside = (z > 1e-6) & (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
-        depth = np.asarray(frame.depth, np.float64)[np.clip(v, 0, k.height - 1), np.clip(u, 0, k.width - 1)]
+        u, v = np.clip(u, 0, k.width - 1), np.clip(v, 0, k.height - 1)
+        depth = np.asarray(frame.depth, np.float64)[v, u]
         measured = inside & np.isfinite(depth) & (depth > 0)
-        carved = measured & (depth > z + self.margin) & ~self.free
+        free = depth > z + self.margin
+        if self.table_height is not None:
+            ray = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(z)], axis=-1)  # pixel centre, z = 1
+            hit_z = (ray * np.where(measured, depth, 0.0)[:, None]) @ T[2, :3] + T[
+                2, 3
+            ]  # world height of the ray's end
+            free |= (hit_z < self.table_height + self.above_table) & (z < depth + self.margin)
+        carved = measured & free & ~self.free
         self.free |= carved
         return int(carved.sum())
 
