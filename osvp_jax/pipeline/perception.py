@@ -206,9 +206,8 @@ class FreeSpaceCarving:
         free = depth > z + self.margin
         if self.table_height is not None:
             ray = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(z)], axis=-1)  # pixel centre, z = 1
-            hit_z = (ray * np.where(measured, depth, 0.0)[:, None]) @ T[2, :3] + T[
-                2, 3
-            ]  # world height of the ray's end
+            hit = ray * np.where(measured, depth, 0.0)[:, None]  # where the pixel's ray ended (camera frame)
+            hit_z = hit @ T[2, :3] + T[2, 3]  # its height in the world
             free |= (hit_z < self.table_height + self.above_table) & (z < depth + self.margin)
         carved = measured & free & ~self.free
         self.free |= carved
