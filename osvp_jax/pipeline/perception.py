@@ -205,7 +205,7 @@ class FreeSpaceCarving:
         measured = inside & np.isfinite(depth) & (depth > 0)
         free = depth > z + self.margin
         if self.table_height is not None:
-            ray = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(z)], axis=-1)  # pixel centre, z = 1
+            ray = k.pixel_directions()[v, u]  # through the pixel's centre, z = 1
             hit = ray * np.where(measured, depth, 0.0)[:, None]  # where the pixel's ray ended (camera frame)
             hit_z = hit @ T[2, :3] + T[2, 3]  # its height in the world
             free |= (hit_z < self.table_height + self.above_table) & (z < depth + self.margin)
