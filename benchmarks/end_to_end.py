@@ -81,6 +81,7 @@ def child(args) -> None:
 
     from osvp_jax import compile_cache
 
+    compile_cache.deterministic_gpu()  # as the CLI does
     compile_cache.enable(args.cache_dir)
     import_s = time.perf_counter() - t_import
     runs = []

@@ -547,6 +547,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    from osvp_jax import compile_cache
+
+    compile_cache.deterministic_gpu()  # bit-identical results on a GPU too (before the first computation)
     try:
         return args.func(args)
     except KeyboardInterrupt:

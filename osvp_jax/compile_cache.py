@@ -5,6 +5,8 @@ XLA compilations.
     with compile_cache.CompileLog() as log:
         ...                                # log.compiles, log.cache_hits, log.compile_s
 
+    compile_cache.deterministic_gpu()      # before the first computation: bit-identical GPU runs
+
 The cache keeps XLA's compiled executables on disk, keyed by the lowered program, the backend and the
 compiler flags, so a second process skips the compilations of the first; an executable read back is
 the one that was written, so cached and uncached runs give bit-identical results. It grows with
@@ -16,6 +18,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import os
+import re
 from pathlib import Path
 
 ENV = "OSVP_JAX_CACHE"  # a folder for the cache, or "off" to disable it
@@ -26,6 +29,7 @@ COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # every XLA compil
 TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
 LOWER_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 HIT_EVENT = "/jax/compilation_cache/cache_hits"
+DETERMINISTIC_GPU = "xla_gpu_deterministic_ops"  # XLA flag: GPU reductions and scatters in a fixed order
 
 
 def default_dir() -> Path:
@@ -66,6 +70,20 @@ def enable(path: str | os.PathLike | None = None) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_S)
     return folder
+
+
+def deterministic_gpu() -> bool:
+    """Ask XLA for deterministic GPU kernels, so that two GPU runs of one job give bit-identical
+    results (without it, reductions and scatter-adds sum in a varying order). No effect on the CPU.
+    Appends --xla_gpu_deterministic_ops=true to $XLA_FLAGS unless $XLA_FLAGS names that flag already
+    (the user's setting stands). Call it before JAX's first computation; worker processes inherit
+    it. Returns whether the flag is on."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    given = re.search(rf"--{DETERMINISTIC_GPU}(?:=(\S*))?", flags)
+    if given is None:
+        os.environ["XLA_FLAGS"] = f"{flags} --{DETERMINISTIC_GPU}=true".strip()
+        return True
+    return (given.group(1) or "true").lower() in ("true", "1")
 
 
 @dataclasses.dataclass

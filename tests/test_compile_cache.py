@@ -5,6 +5,7 @@ processes), and the compile counter."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import jax
@@ -47,6 +48,23 @@ def test_resolve_the_folder(monkeypatch, tmp_path):
         monkeypatch.setenv(compile_cache.ENV, off)
         assert compile_cache.resolve() is None
     assert compile_cache.resolve("off") is None
+
+
+def test_deterministic_gpu_adds_the_flag_and_keeps_the_users(monkeypatch):
+    """XLA_FLAGS gets --xla_gpu_deterministic_ops=true beside the flags already there; a setting
+    of the user's for that flag is kept as it is, and reported."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert compile_cache.deterministic_gpu()
+    assert os.environ["XLA_FLAGS"] == "--xla_gpu_deterministic_ops=true"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert compile_cache.deterministic_gpu()
+    assert os.environ["XLA_FLAGS"].split() == [
+        "--xla_force_host_platform_device_count=2",
+        "--xla_gpu_deterministic_ops=true",
+    ]
+    for users, on in (("--xla_gpu_deterministic_ops=false", False), ("--xla_gpu_deterministic_ops", True)):
+        monkeypatch.setenv("XLA_FLAGS", users)
+        assert compile_cache.deterministic_gpu() is on and os.environ["XLA_FLAGS"] == users
 
 
 def test_unusable_folder_is_a_clear_error(tmp_path):
