@@ -1,5 +1,5 @@
-"""JAX's persistent compilation cache (on by default for the CLI and the campaign) and a counter of
-XLA compilations.
+"""JAX's persistent compilation cache (on by default for the CLI and the campaign), a counter of
+XLA compilations, and deterministic GPU kernels (on for the CLI).
 
     path = compile_cache.enable()          # ~/.cache/osvp-jax/jax, $OSVP_JAX_CACHE, or None if "off"
     with compile_cache.CompileLog() as log:
