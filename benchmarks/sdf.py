@@ -162,28 +162,29 @@ def bench_preset(
 def profile_updates(cfg: S.MapConfig, frames, shape) -> dict:
     """Milliseconds per phase of OnlineMap.update (medians over the stream without its first frame).
 
-    frame_rays: frame -> packed rays in NumPy; update_no_steps: the update's device call with a budget
-    of 0 steps on a copy of the replay window (host -> device copy of the rays, keyframe test, store
-    writes, dispatch and the one sync); keyframe_test: its sphere trace alone; train_call: `train(0)`'s
-    dispatch and sync; update: the whole update; step: (update - frame_rays - update_no_steps) / steps.
+    frame_rays: frame -> packed rays in NumPy; update_no_steps: an update of a second map whose budget
+    is 0 steps (`max_steps_per_update=0`: host -> device copy of the rays, keyframe test, store
+    writes, dispatch and the one sync), less frame_rays; keyframe_test: its sphere trace alone;
+    train_call: `train(0)`'s dispatch and sync; update: the whole update; step: (update - frame_rays -
+    update_no_steps) / steps.
     """
     region = S.Region(tuple(np.asarray(shape.center, float)), (0.1, 0.1, 0.1))
     om = S.OnlineMap(region, cfg, jax.random.key(1))
-    c, rng, no_steps = om.config, np.random.default_rng(0), M.update_schedule(cfg, 0)
+    no_steps = dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, max_steps_per_update=0))
+    om_fixed = S.OnlineMap(region, no_steps, jax.random.key(1))  # the same calls and shapes, no training
+    c, rng = om.config, np.random.default_rng(0)
     ms: dict = {k: [] for k in ("frame_rays", "update_no_steps", "keyframe_test", "train_call", "update", "step")}
     for i, f in enumerate(frames):
         t0 = time.perf_counter()
         packed = M.frame_rays(f, region, c, rng, closing=False, image=False)[1].packed
         t_rays = time.perf_counter() - t0
-        copy = _block(jax.tree_util.tree_map(jnp.copy, om._replay))
-        t0 = time.perf_counter()
-        np.asarray(om._device_update(copy, packed, 0, no_steps)[2])
-        t_fixed = time.perf_counter() - t0
+        _, t_fixed = _timed(om_fixed.update, f)
+        t_fixed -= t_rays
         idx = jnp.asarray(rng.integers(0, int(np.count_nonzero(packed[:, 9] > packed[:, 8])), c.schedule.keyframe_rays))
         rays = [jnp.asarray(packed[:, a:b])[idx] for a, b in ((0, 3), (3, 6), (8, 9), (9, 10))]
         rays[2:] = [r[:, 0] for r in rays[2:]]
         _, t_test = _timed(T.render_depth, om.map.params, *rays, net_cfg=c.network)
-        _, t_train = _timed(lambda: float(om._train_steps(0, om._key)[1]))
+        _, t_train = _timed(om.train, 0) if om.n_frames else (None, float("nan"))
         info, t_update = _timed(om.update, f)
         if i == 0:
             continue

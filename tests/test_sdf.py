@@ -327,8 +327,18 @@ def test_step_budget_carries_keyframe_steps_over():
     plain = S.OnlineMap(_region(shape), CFG, jax.random.key(0), warm_up=False)
     info = plain.update(frames[0])
     assert info.steps == CFG.schedule.steps_keyframe and info.pending == plain.pending_steps == 0
+    # A budget of 0: the updates store and test frames without a step; catch_up() runs all they owe.
+    deferred = S.OnlineMap(_region(shape), _scheduled(max_steps_per_update=0), jax.random.key(0))
+    infos = [deferred.update(f) for f in frames[:2]]
+    owed = sum(CFG.schedule.steps_keyframe if i.keyframe else CFG.schedule.steps_frame for i in infos)
+    assert [i.steps for i in infos] == [0, 0] and deferred.pending_steps == owed
+    np.testing.assert_array_equal(  # no step taken: still the initial network
+        np.asarray(deferred.map.phi(jnp.zeros((3, 3)))),
+        np.asarray(S.OnlineMap(_region(shape), cfg, jax.random.key(0), warm_up=False).map.phi(jnp.zeros((3, 3)))),
+    )
+    assert np.isfinite(deferred.catch_up()) and deferred.pending_steps == 0
     with pytest.raises(ValueError, match="max_steps_per_update"):
-        S.OnlineMap(_region(shape), _scheduled(max_steps_per_update=0))
+        S.OnlineMap(_region(shape), _scheduled(max_steps_per_update=-1))
 
 
 def test_keyframes_beyond_max_replace_all_but_the_first():

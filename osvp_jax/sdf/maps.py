@@ -52,7 +52,7 @@ class ScheduleConfig:
     max_keyframes: int = 16  # keyframe slots of the replay window
     steps_keyframe: int = 60  # steps after a new keyframe
     steps_frame: int = 10  # steps after an ordinary frame
-    max_steps_per_update: int | None = None  # steps of one update at most, the rest carried over; None: all at once
+    max_steps_per_update: int | None = None  # steps per update at most, the rest carried over; None: no limit
     keyframe_rays: int = 400  # test rays of the keyframe check
     keyframe_tol: float = 0.12  # relative depth error counted as "explained"
     keyframe_fraction: float = 0.65  # keyframe if fewer than this fraction is explained

@@ -176,7 +176,8 @@ class OnlineMap:
     `keyframe_fraction` of `keyframe_rays` test rays rendered within `keyframe_tol` relative depth
     error, all of `MapConfig.schedule`), and takes `steps_keyframe` or `steps_frame` AdamW steps over
     the window (with `max_steps_per_update`, at most that many now; the rest stay `pending_steps` and
-    run in the next updates, `train` or `catch_up`). Unusable frames are skipped with a warning and
+    run in the next updates, `train` or `catch_up`; 0: updates only store and test, `train` or
+    `catch_up` train). Unusable frames are skipped with a warning and
     leave the map unchanged. `map` is the current SDFMap. With `warm_up` (default) the constructor
     compiles the update and the training loop, so that no update pays for compilation.
 
@@ -191,8 +192,8 @@ class OnlineMap:
         if self.config.samples.n_recent < 1:
             raise ValueError("OnlineMap needs config.samples.n_recent >= 1")
         budget = self.config.schedule.max_steps_per_update
-        if budget is not None and (not isinstance(budget, int) or budget < 1):
-            raise ValueError(f"MapConfig.schedule.max_steps_per_update must be None or a positive int, got {budget!r}")
+        if budget is not None and (not isinstance(budget, int) or budget < 0):
+            raise ValueError(f"MapConfig.schedule.max_steps_per_update must be None or an int >= 0, got {budget!r}")
         key = jax.random.key(0) if key is None else key
         self._key, k_init, k_updates, k_rays = jax.random.split(key, 4)
         self._rng = host_rng(k_rays)  # draws the stored rays of frames with more than rays_stored
