@@ -177,9 +177,9 @@ class OnlineMap:
     error, all of `MapConfig.schedule`), and takes `steps_keyframe` or `steps_frame` AdamW steps over
     the window (with `max_steps_per_update`, at most that many now; the rest stay `pending_steps` and
     run in the next updates, `train` or `catch_up`; 0: updates only store and test, `train` or
-    `catch_up` train). Unusable frames are skipped with a warning and
-    leave the map unchanged. `map` is the current SDFMap. With `warm_up` (default) the constructor
-    compiles the update and the training loop, so that no update pays for compilation.
+    `catch_up` train). Unusable frames are skipped with a warning and leave the map unchanged. `map`
+    is the current SDFMap. With `warm_up` (default) the constructor compiles the update and the
+    training loop, so that no update pays for compilation.
 
     The ray store stays on the device; an update is one jitted call (`_online_update`: keyframe test,
     slot choice, training) and one host sync, after the frame's rays are computed in NumPy.
