@@ -77,7 +77,8 @@ class Method:
     `capture` (None: as configured), `online_views` (on, with the configured settings or the
     defaults), `paper_window` (the execution of `ExecutionConfig.paper`, the sliding window of 20) and
     `price_bridges` (False: the path IK's branch choice ignores where a branch switch takes the
-    camera, `JointPathConfig.excursion_weight` = 0)."""
+    camera, `JointPathConfig.excursion_weight` = 0, and the bridges look at the centre without holding
+    d*, `BridgeConfig.standoff_weight` = 0)."""
 
     name: str
     display: str
@@ -98,8 +99,9 @@ class Method:
             rest = {f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"}
             config = dataclasses.replace(config, execution=ExecutionConfig.paper(**rest))
         if not self.price_bridges:
+            bridge = config.bridge and dataclasses.replace(config.bridge, standoff_weight=0.0)
             config = dataclasses.replace(
-                config, joint_path=dataclasses.replace(config.joint_path, excursion_weight=0.0)
+                config, joint_path=dataclasses.replace(config.joint_path, excursion_weight=0.0), bridge=bridge
             )
         changes = {k: v for k, v in (("join", self.join), ("capture", self.capture)) if v is not None}
         return dataclasses.replace(config, **changes) if changes else config

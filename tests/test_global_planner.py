@@ -425,6 +425,66 @@ def test_look_at_bridges_look_at_the_nearest_surface_point(robot):
         look_at_bridges(robot, qb, orig, c, 0.0, surface_points=np.zeros((0, 3)))
 
 
+def _standoff_case(robot):
+    """q_a looks at a sphere of surface points 0.25 m ahead (at d* = 0.25 m from it); q_b is a
+    reconfiguration away. Returns q_a, q_b, the surface (M, 3), its centre and d*."""
+    q_a = np.asarray(robot.home, np.float64)
+    T_a = np.asarray(robot.camera_pose(q_a), np.float64)
+    radius, d_star = 0.08, 0.25
+    c = T_a[:3, 3] + (d_star + radius) * T_a[:3, 2]
+    u = np.random.default_rng(1).standard_normal((400, 3))
+    surface = c + radius * u / np.linalg.norm(u, axis=1, keepdims=True)
+    return q_a, q_a + np.array([0.9, 0.0, 0.0, 0.0, 1.0, 0.0, 1.2]), surface, c, d_star
+
+
+def test_bridge_standoff_holds_the_camera_at_d_star(robot):
+    from osvp_jax.path import BridgeConfig, bridge_jumps, look_at_bridges
+
+    q_a, q_b, surface, c, d_star = _standoff_case(robot)
+    qb, orig = bridge_jumps(np.stack([q_a, q_a, q_b, q_b]), 0.1)
+
+    def e_dist(Q):  # the camera's distance to the nearest surface point, minus d*, on the bridge [m]
+        p = np.asarray(robot.camera_pose(Q), np.float64)[:, :3, 3]
+        return np.linalg.norm(p[:, None] - surface[None], axis=-1).min(1) - d_star
+
+    free, orig_free = look_at_bridges(robot, qb, orig, c, 0.0, 0.1, BridgeConfig(), surface_points=surface)
+    held, orig_held = look_at_bridges(
+        robot, qb, orig, c, 0.0, 0.1, BridgeConfig(standoff_weight=1e4), surface_points=surface, d_star=d_star
+    )
+    np.testing.assert_array_equal(held[orig_held], np.stack([q_a, q_a, q_b, q_b]))
+    assert np.abs(np.diff(held, axis=0)).max() <= 0.1 + 1e-9 and bool(robot.within_limits(held, tol=0.0).all())
+    e_free, e_held = np.abs(e_dist(free[~orig_free])), np.abs(e_dist(held[~orig_held]))
+    # q_b's camera is 19 cm off d*: near it the bridge must leave d*; before that, only the held one keeps it
+    half = len(e_held) // 2
+    assert e_held[:half].max() < 0.002 < 0.01 < e_free[: len(e_free) // 2].max()
+    assert e_held.mean() < 0.5 * e_free.mean()
+    with pytest.raises(ValueError, match="standoff_weight"):
+        look_at_bridges(robot, qb, orig, c, 0.0, 0.1, BridgeConfig(standoff_weight=1e4), surface_points=surface)
+
+
+def test_bridge_energy_gradient_matches_finite_differences(x64):
+    import kinematics
+    from osvp_jax.path.bridge import BridgeConfig, _energy
+
+    robot = kinematics.load_panda(jnp.float64)
+    q_a, q_b, surface, c, d_star = _standoff_case(robot)
+    t = np.linspace(0.1, 0.9, 5)[:, None]
+    inner = q_a + t * (q_b - q_a) + 0.01 * np.random.default_rng(2).standard_normal((5, 7))
+    mask = np.array([1.0, 1.0, 1.0, 1.0, 0.0])  # the last one is padding
+    config = BridgeConfig(standoff_weight=1e4, min_center_distance=0.4)  # the centre term acts too
+
+    def f(x):
+        return _energy(x, mask, q_a, q_b, robot, c, surface, 0.05, d_star, config)
+
+    g = np.asarray(jax.grad(f)(jnp.asarray(inner)))
+    h, fd = 1e-6, np.zeros_like(inner)
+    for i, j in itertools.product(range(5), range(7)):
+        e = np.zeros_like(inner)
+        e[i, j] = h
+        fd[i, j] = (f(inner + e) - f(inner - e)) / (2 * h)
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max())
+
+
 # --- the order chosen with the arm's IK solutions -------------------------------------------------
 @pytest.mark.parametrize("seed", range(4))
 def test_joint_aware_path_equals_brute_force(seed):

@@ -15,10 +15,13 @@ table top, looking away from the object, and these few bridges gave 60-85% of th
                                                             target: the nearest of the given surface
                                                             points (the prior's), else the centre c
       + w_pen sum_i [relu(z_min - p_z)^2 + relu(r_min - ||p - c||)^2 + joint-limit margins^2]
+      + w_d sum_i (||t_i - p_i|| - d*)^2                  t_i: the camera's target (u_i's end)
 
 so the camera looks at the object (at its centre, or along the estimated surface normal, which is
 what Eq. 5 and the MOE measure) while the arm reconfigures, stays above the table and off the
-object. Afterwards, steps larger than `max_step` are split again by linear interpolation.
+object; with w_d > 0 (surface points given) it also holds the standoff d*, so a reconfiguration
+sweeps the camera along the object at d* instead of away from it (Eq. 3's e_dist). Afterwards,
+steps larger than `max_step` are split again by linear interpolation.
 """
 
 from __future__ import annotations
@@ -47,9 +50,17 @@ class BridgeConfig:
     learning_rate: float = 0.02  # [rad] Adam step size
     n_steps: int = 1000
     n_targets: int = 1024  # surface points the look-at targets are drawn from (a static shape)
+    standoff_weight: float = 0.0  # w_d [1/m^2]: pull to d* from the target surface point; 0: off
 
     def __post_init__(self):
-        for name in ("look_weight", "penalty_weight", "min_height", "min_center_distance", "limit_margin"):
+        for name in (
+            "look_weight",
+            "penalty_weight",
+            "standoff_weight",
+            "min_height",
+            "min_center_distance",
+            "limit_margin",
+        ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BridgeConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not (self.learning_rate > 0 and isinstance(self.n_steps, int) and self.n_steps >= 1):
@@ -59,7 +70,7 @@ class BridgeConfig:
             )
 
 
-def _energy(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, config: BridgeConfig):
+def _energy(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, d_star, config: BridgeConfig):
     """E of one bridge: inner (L, n) padded with q_b where mask is False; targets (M, 3): each camera
     looks at its nearest target (the choice itself is not differentiated)."""
     Q = jnp.concatenate([q_a[None], inner, q_b[None]])
@@ -69,25 +80,31 @@ def _energy(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, config:
     p, z = T[:, :3, 3], T[:, :3, 2]
     nearest = jnp.argmin(jnp.sum((p[:, None] - jax.lax.stop_gradient(targets)[None]) ** 2, -1), axis=1)
     v = targets[nearest] - p
-    look = 1.0 - jnp.sum(z * v, -1) / jnp.maximum(jnp.linalg.norm(v, axis=-1), 1e-6)
+    reach = jnp.linalg.norm(v, axis=-1)
+    look = 1.0 - jnp.sum(z * v, -1) / jnp.maximum(reach, 1e-6)
     dist = jnp.linalg.norm(center - p, axis=-1)
     m = config.limit_margin
     limits = jnp.sum(jax.nn.relu(robot.lower + m - inner) ** 2 + jax.nn.relu(inner - robot.upper + m) ** 2, -1)
     pen = jax.nn.relu(z_min - p[:, 2]) ** 2 + jax.nn.relu(config.min_center_distance - dist) ** 2 + limits
-    return smooth + jnp.sum(mask * (config.look_weight * look + config.penalty_weight * pen))
+    per_waypoint = config.look_weight * look + config.penalty_weight * pen
+    if config.standoff_weight > 0:  # static: the default energy is left as it was
+        per_waypoint = per_waypoint + config.standoff_weight * (reach - d_star) ** 2
+    return smooth + jnp.sum(mask * per_waypoint)
 
 
 @functools.partial(jax.jit, static_argnames="config")
-def _optimize(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, config: BridgeConfig):
-    """All bridges (B, L, n) at once; padded entries stay at q_b (their gradient is masked)."""
+def _optimize(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, d_star, config: BridgeConfig):
+    """All bridges (B, L, n) at once, by Adam steps projected onto the joint limits; padded entries
+    stay at q_b (their gradient is masked)."""
     tx = optax.adam(config.learning_rate)
-    grad = jax.vmap(jax.grad(_energy), in_axes=(0, 0, 0, 0, None, None, None, None, None))
+    grad = jax.vmap(jax.grad(_energy), in_axes=(0, 0, 0, 0, None, None, None, None, None, None))
 
     def step(carry, _):
         x, state = carry
-        g = grad(x, mask, q_a, q_b, robot, center, targets, z_min, config) * mask[..., None]
+        g = grad(x, mask, q_a, q_b, robot, center, targets, z_min, d_star, config) * mask[..., None]
         updates, state = tx.update(g, state, x)
-        return (optax.apply_updates(x, updates), state), None
+        x = jnp.clip(optax.apply_updates(x, updates), robot.lower, robot.upper)  # projected: within the limits
+        return (x, state), None
 
     (x, _), _ = jax.lax.scan(step, (inner, tx.init(inner)), None, length=config.n_steps)
     return x
@@ -114,15 +131,22 @@ def look_at_bridges(
     max_step: float = 0.1,
     config: BridgeConfig = BridgeConfig(),
     surface_points=None,
+    d_star: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reshape the bridges of `bridge_jumps`' output (q (K, n) [rad], original (K,) bool) so that
     the camera keeps looking at the nearest of `surface_points` (M, 3) [m] (the prior's surface), or
     at `center` (3,) [m] without them; returns (q', original') like `bridge_jumps`, with the
-    waypoints of the input path unchanged and more bridge waypoints where the steps grew."""
+    waypoints of the input path unchanged and more bridge waypoints where the steps grew. d_star [m]:
+    the standoff that `config.standoff_weight` > 0 holds (then surface_points are needed)."""
     q = np.asarray(q, np.float64)
     original = np.asarray(original, bool)
     if q.ndim != 2 or original.shape != (len(q),):
         raise ValueError(f"q must be (K, n_dof) with original (K,), got {q.shape} and {original.shape}")
+    if config.standoff_weight > 0 and (surface_points is None or d_star is None or not d_star > 0):
+        raise ValueError(
+            f"BridgeConfig.standoff_weight={config.standoff_weight} needs surface_points and d_star > 0 m, got "
+            f"{'no' if surface_points is None else len(surface_points)} points and d_star={d_star}"
+        )
     runs = [(s, e) for s, e in false_runs(original) if s > 0 and e < len(q)]  # inserted waypoints
     if not runs:
         return q, original
@@ -148,6 +172,7 @@ def look_at_bridges(
             jnp.asarray(center, dtype),
             jnp.asarray(_targets(center, surface_points, config.n_targets), dtype),
             jnp.asarray(table_height + config.min_height, dtype),
+            jnp.asarray(d_star or 0.0, dtype),
             config,
         ),
         np.float64,

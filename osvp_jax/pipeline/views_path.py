@@ -87,8 +87,17 @@ def path_through_views(
         raise PlanningError(f"IK failed along the path between the views: {joint_path.message}")
     q, original = bridge_jumps(joint_path.q, config.max_bridge_step)
     if config.bridge is not None:
+        standoff = config.bridge.standoff_weight > 0  # then the bridges look at and hold d* from M_p's surface
         q, original = look_at_bridges(
-            robot, q, original, plan.center, config.perception.table_height, config.max_bridge_step, config.bridge
+            robot,
+            q,
+            original,
+            plan.center,
+            config.perception.table_height,
+            config.max_bridge_step,
+            config.bridge,
+            surface_points=prior.surface_points if standoff else None,
+            d_star=config.d_star if standoff else None,
         )
     if len(q) > len(joint_path.q):
         messages.append(f"{len(q) - len(joint_path.q)} joint-space waypoints bridge IK branch switches")
