@@ -24,6 +24,7 @@ import numpy as np
 from osvp_jax import baselines, files, ik, metrics, world
 from osvp_jax.campaign import METRIC_KEYS
 from osvp_jax.frames import Frame, Intrinsics
+from osvp_jax.path import BridgeConfig
 from osvp_jax.pipeline import (
     ExecutionConfig,
     OnlineViewsConfig,
@@ -75,10 +76,10 @@ class Method:
     its rows in table.md), `plan_fn` (PlanContext -> ViewPlan), whether it `replans` while the robot
     moves, and what it changes in the trial's pipeline config (`pipeline_config`): `join` and
     `capture` (None: as configured), `online_views` (on, with the configured settings or the
-    defaults), `paper_window` (the execution of `ExecutionConfig.paper`, the sliding window of 20) and
+    defaults), `paper_window` (the execution of `ExecutionConfig.paper`, the sliding window of 20),
     `price_bridges` (False: the path IK's branch choice ignores where a branch switch takes the
-    camera, `JointPathConfig.excursion_weight` = 0, and the bridges look at the centre without holding
-    d*, `BridgeConfig.standoff_weight` = 0)."""
+    camera, `JointPathConfig.excursion_weight` = 0) and `bridge` (the look-at bridges' settings;
+    None: as configured)."""
 
     name: str
     display: str
@@ -89,6 +90,7 @@ class Method:
     online_views: bool = False
     paper_window: bool = False
     price_bridges: bool = True
+    bridge: BridgeConfig | None = None
 
     def pipeline_config(self, config: PipelineConfig) -> PipelineConfig:
         """The pipeline config this method runs with, from the trial's."""
@@ -99,19 +101,24 @@ class Method:
             rest = {f.name: getattr(ex, f.name) for f in dataclasses.fields(ex) if f.name != "replan"}
             config = dataclasses.replace(config, execution=ExecutionConfig.paper(**rest))
         if not self.price_bridges:
-            bridge = config.bridge and dataclasses.replace(config.bridge, standoff_weight=0.0)
             config = dataclasses.replace(
-                config, joint_path=dataclasses.replace(config.joint_path, excursion_weight=0.0), bridge=bridge
+                config, joint_path=dataclasses.replace(config.joint_path, excursion_weight=0.0)
             )
+        if self.bridge is not None:
+            config = dataclasses.replace(config, bridge=self.bridge)
         changes = {k: v for k, v in (("join", self.join), ("capture", self.capture)) if v is not None}
         return dataclasses.replace(config, **changes) if changes else config
 
 
+#: Bridges that look at M_p's surface and hold d* from it (the "ours-held-bridges" ablation;
+#: benchmarks/README.md, "Bridges that hold d*").
+HELD_BRIDGES = BridgeConfig(standoff_weight=1e4)
+
 #: The methods by name, in Table I's order: ours and the two baselines (as their papers describe them:
 #: straight paths, images at the views, each pose's IK branch chosen without pricing where a switch
-#: takes the camera), then the ablations: ours learning online views, the paper's
-#: sliding window of 20, our initial path executed as planned, and the baselines joined by our SLERP
-#: path with video capture. The first three are Table I's main rows (`osvp-jax bench`'s default).
+#: takes the camera), then the ablations: ours learning online views, the paper's sliding window of
+#: 20, ours with bridges held at d*, our initial path executed as planned, and the baselines joined
+#: by our SLERP path with video capture. The first three are Table I's main rows (`osvp-jax bench`'s default).
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
@@ -125,6 +132,7 @@ METHODS: dict[str, Method] = {
         ),
         Method("ours-online", "Ours + online views", plan_ours, replans=True, online_views=True),
         Method("ours-paper", "Ours, paper's window (20)", plan_ours, replans=True, paper_window=True),
+        Method("ours-held-bridges", "Ours, bridges held at d*", plan_ours, replans=True, bridge=HELD_BRIDGES),
         Method("ours-no-replan", "Ours without replanning", plan_ours, replans=False),
         Method("dm-osvp-video", "DM-OSVP, our path and video", baselines.plan_dm_osvp, replans=False),
         Method("ma-scvp-video", "MA-SCVP, our path and video", baselines.plan_ma_scvp, replans=False),

@@ -20,8 +20,9 @@ table top, looking away from the object, and these few bridges gave 60-85% of th
 so the camera looks at the object (at its centre, or along the estimated surface normal, which is
 what Eq. 5 and the MOE measure) while the arm reconfigures, stays above the table and off the
 object; with w_d > 0 (surface points given) it also holds the standoff d*, so a reconfiguration
-sweeps the camera along the object at d* instead of away from it (Eq. 3's e_dist). Afterwards,
-steps larger than `max_step` are split again by linear interpolation.
+sweeps the camera along the object at d* instead of away from it (Eq. 3's e_dist). Every Adam step
+is projected onto the joint limits. Afterwards, steps larger than `max_step` are split again by linear
+interpolation.
 """
 
 from __future__ import annotations

@@ -130,8 +130,7 @@ class PipelineConfig:
     # [m] the reconstruction is M_c's surface within this of an observed point (sdf.observed_part); None: all of it
     reconstruction_radius: float | None = 0.01
     max_bridge_step: float = 0.1  # [rad] steps of the initial joint path larger than this are bridged (bridge_jumps)
-    # bridges that look at M_p's surface and hold d* from it (path.look_at_bridges); None: linear
-    bridge: BridgeConfig | None = BridgeConfig(standoff_weight=1e4)
+    bridge: BridgeConfig | None = BridgeConfig()  # bridges that look at the object (path.look_at_bridges); None: linear
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
     online_views: OnlineViewsConfig | None = None  # views added online for unseen surface; None: the planned ones only
 
