@@ -88,7 +88,7 @@ def _energy(inner, mask, q_a, q_b, robot: Robot, center, targets, z_min, d_star,
     limits = jnp.sum(jax.nn.relu(robot.lower + m - inner) ** 2 + jax.nn.relu(inner - robot.upper + m) ** 2, -1)
     pen = jax.nn.relu(z_min - p[:, 2]) ** 2 + jax.nn.relu(config.min_center_distance - dist) ** 2 + limits
     per_waypoint = config.look_weight * look + config.penalty_weight * pen
-    if config.standoff_weight > 0:  # static: the default energy is left as it was
+    if config.standoff_weight > 0:  # a static choice: off, the term costs nothing
         per_waypoint = per_waypoint + config.standoff_weight * (reach - d_star) ** 2
     return smooth + jnp.sum(mask * per_waypoint)
 
