@@ -110,9 +110,12 @@ class Method:
         return dataclasses.replace(config, **changes) if changes else config
 
 
-#: Bridges that look at M_p's surface and hold d* from it (the "ours-held-bridges" ablation;
-#: benchmarks/README.md, "Bridges that hold d*").
+#: Bridges that look at M_p's surface and hold d* from it, every one of them (the "ours-held-bridges"
+#: ablation; ours holds only the reconfigurations, PipelineConfig.bridge; benchmarks/README.md,
+#: "Bridges that hold d*").
 HELD_BRIDGES = BridgeConfig(standoff_weight=1e4)
+#: Bridges that look at the object's centre, none held at d*: the baselines' (Table I's rows).
+CENTRE_BRIDGES = BridgeConfig()
 
 #: The methods by name, in Table I's order: ours and the two baselines (as their papers describe them:
 #: straight paths, images at the views, each pose's IK branch chosen without pricing where a switch
@@ -124,7 +127,16 @@ METHODS: dict[str, Method] = {
     for m in (
         Method("ours", "Ours", plan_ours, replans=True),
         *(
-            Method(name, display, plan, replans=False, join="straight", capture="views", price_bridges=False)
+            Method(
+                name,
+                display,
+                plan,
+                replans=False,
+                join="straight",
+                capture="views",
+                price_bridges=False,
+                bridge=CENTRE_BRIDGES,
+            )
             for name, display, plan in (
                 ("dm-osvp", "DM-OSVP", baselines.plan_dm_osvp),
                 ("ma-scvp", "MA-SCVP", baselines.plan_ma_scvp),
@@ -134,8 +146,8 @@ METHODS: dict[str, Method] = {
         Method("ours-paper", "Ours, paper's window (20)", plan_ours, replans=True, paper_window=True),
         Method("ours-held-bridges", "Ours, bridges held at d*", plan_ours, replans=True, bridge=HELD_BRIDGES),
         Method("ours-no-replan", "Ours without replanning", plan_ours, replans=False),
-        Method("dm-osvp-video", "DM-OSVP, our path and video", baselines.plan_dm_osvp, replans=False),
-        Method("ma-scvp-video", "MA-SCVP, our path and video", baselines.plan_ma_scvp, replans=False),
+        Method("dm-osvp-video", "DM-OSVP, our path and video", baselines.plan_dm_osvp, False, bridge=CENTRE_BRIDGES),
+        Method("ma-scvp-video", "MA-SCVP, our path and video", baselines.plan_ma_scvp, False, bridge=CENTRE_BRIDGES),
     )
 }
 #: Each method's title in table.md (`display` of `osvp_jax.campaign.format_table`), in METHODS' order.

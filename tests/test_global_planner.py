@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from pathlib import Path
@@ -460,6 +461,28 @@ def test_bridge_standoff_holds_the_camera_at_d_star(robot):
     assert e_held.mean() < 0.5 * e_free.mean()
     with pytest.raises(ValueError, match="standoff_weight"):
         look_at_bridges(robot, qb, orig, c, 0.0, 0.1, BridgeConfig(standoff_weight=1e4), surface_points=surface)
+
+
+def test_bridge_standoff_holds_only_the_long_reconfigurations(robot):
+    """hold_min_travel: the bridge that turns a joint by 1.2 rad is held at d* exactly as with every
+    bridge held; the one of 0.15 rad is shaped as without w_d (looking at the centre)."""
+    from osvp_jax.path import BridgeConfig, bridge_jumps, look_at_bridges
+
+    q_a, q_b, surface, c, d_star = _standoff_case(robot)
+    q_c = q_b + np.array([0.0, 0.0, 0.0, 0.0, 0.15, 0.0, 0.0])
+    qb, orig = bridge_jumps(np.stack([q_a, q_a, q_b, q_b, q_c, q_c]), 0.1)
+    held = BridgeConfig(standoff_weight=1e4)
+    runs = [
+        look_at_bridges(robot, qb, orig, c, 0.0, 0.1, cfg, surface_points=surface, d_star=d_star)[0]
+        for cfg in (held, dataclasses.replace(held, hold_min_travel=0.5))
+    ]
+    centre, _ = look_at_bridges(robot, qb, orig, c, 0.0, 0.1, BridgeConfig())
+    all_held, selective = runs
+    k = int(np.flatnonzero((np.abs(selective - q_b).max(1) == 0))[0])  # q_b: the first bridge's end
+    assert len(selective) > k + 2 and len(all_held) > k
+    np.testing.assert_allclose(selective[:k], all_held[:k], atol=1e-5)
+    np.testing.assert_allclose(selective[k:], centre[len(centre) - len(selective) + k :], atol=1e-5)
+    assert np.abs(selective[k + 2 :] - all_held[len(all_held) - len(selective) + k + 2 :]).max() > 1e-3
 
 
 def test_bridge_energy_gradient_matches_finite_differences(x64):

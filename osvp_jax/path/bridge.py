@@ -52,12 +52,14 @@ class BridgeConfig:
     n_steps: int = 1000
     n_targets: int = 1024  # surface points the look-at targets are drawn from (a static shape)
     standoff_weight: float = 0.0  # w_d [1/m^2]: pull to d* from the target surface point; 0: off
+    hold_min_travel: float = 0.0  # [rad] w_d acts only on bridges that turn some joint at least this far
 
     def __post_init__(self):
         for name in (
             "look_weight",
             "penalty_weight",
             "standoff_weight",
+            "hold_min_travel",
             "min_height",
             "min_center_distance",
             "limit_margin",
@@ -123,6 +125,39 @@ def _targets(center, surface_points, n: int) -> np.ndarray:
     return pts[index]
 
 
+def _optimize_runs(robot: Robot, q, runs, center, table_height, config: BridgeConfig, surface_points, d_star):
+    """`_optimize` on the bridges q[s:e] of runs [(s, e)], padded to powers of two (at least 16
+    waypoints) so that few shapes compile; returns each bridge's reshaped inner waypoints (e - s, n)."""
+    dtype = robot.lower.dtype
+    L = max(16, 1 << (max(e - s for s, e in runs) - 1).bit_length())
+    B = 1 << (len(runs) - 1).bit_length()
+    inner = np.zeros((B, L, q.shape[1]))
+    mask = np.zeros((B, L), bool)
+    q_a, q_b = np.zeros((B, q.shape[1])), np.zeros((B, q.shape[1]))
+    for b in range(B):
+        s, e = runs[min(b, len(runs) - 1)]
+        q_a[b], q_b[b] = q[s - 1], q[e]
+        inner[b] = q[e]
+        inner[b, : e - s] = q[s:e]
+        mask[b, : e - s] = b < len(runs)
+    out = np.asarray(
+        _optimize(
+            jnp.asarray(inner, dtype),
+            jnp.asarray(mask, dtype),
+            jnp.asarray(q_a, dtype),
+            jnp.asarray(q_b, dtype),
+            robot,
+            jnp.asarray(center, dtype),
+            jnp.asarray(_targets(center, surface_points, config.n_targets), dtype),
+            jnp.asarray(table_height + config.min_height, dtype),
+            jnp.asarray(d_star or 0.0, dtype),
+            config,
+        ),
+        np.float64,
+    )
+    return [out[b, : e - s] for b, (s, e) in enumerate(runs)]
+
+
 def look_at_bridges(
     robot: Robot,
     q: np.ndarray,
@@ -151,38 +186,26 @@ def look_at_bridges(
     runs = [(s, e) for s, e in false_runs(original) if s > 0 and e < len(q)]  # inserted waypoints
     if not runs:
         return q, original
-    dtype = robot.lower.dtype
-    L = max(16, 1 << (max(e - s for s, e in runs) - 1).bit_length())
-    B = 1 << (len(runs) - 1).bit_length()
-    inner = np.zeros((B, L, q.shape[1]))
-    mask = np.zeros((B, L), bool)
-    q_a, q_b = np.zeros((B, q.shape[1])), np.zeros((B, q.shape[1]))
-    for b in range(B):
-        s, e = runs[min(b, len(runs) - 1)]
-        q_a[b], q_b[b] = q[s - 1], q[e]
-        inner[b] = q[e]
-        inner[b, : e - s] = q[s:e]
-        mask[b, : e - s] = b < len(runs)
-    out = np.asarray(
-        _optimize(
-            jnp.asarray(inner, dtype),
-            jnp.asarray(mask, dtype),
-            jnp.asarray(q_a, dtype),
-            jnp.asarray(q_b, dtype),
-            robot,
-            jnp.asarray(center, dtype),
-            jnp.asarray(_targets(center, surface_points, config.n_targets), dtype),
-            jnp.asarray(table_height + config.min_height, dtype),
-            jnp.asarray(d_star or 0.0, dtype),
-            config,
-        ),
-        np.float64,
-    )
+    # held bridges look at the nearest surface point at d*; the others keep the energy without w_d,
+    # looking at the centre (the given surface points only where nothing is held)
+    travel = np.array([np.abs(q[e] - q[s - 1]).max() for s, e in runs])
+    held = travel >= config.hold_min_travel if config.standoff_weight > 0 else np.zeros(len(runs), bool)
+    free = dataclasses.replace(config, standoff_weight=0.0, hold_min_travel=0.0)
+    groups = ((held, config, surface_points), (~held, free, surface_points if config.standoff_weight == 0 else None))
+    out = [None] * len(runs)
+    for group, group_config, points in groups:
+        index = np.flatnonzero(group)
+        if len(index):
+            shaped = _optimize_runs(
+                robot, q, [runs[i] for i in index], center, table_height, group_config, points, d_star
+            )
+            for i, x in zip(index, shaped):
+                out[i] = x
     pieces, flags, prev = [], [], 0
     for b, (s, e) in enumerate(runs):
         pieces.append(q[prev:s])
         flags.append(original[prev:s])
-        seg, _ = bridge_jumps(np.concatenate([q[s - 1 : s], out[b, : e - s], q[e : e + 1]]), max_step)
+        seg, _ = bridge_jumps(np.concatenate([q[s - 1 : s], out[b], q[e : e + 1]]), max_step)
         pieces.append(seg[1:-1])
         flags.append(np.zeros(len(seg) - 2, bool))
         prev = e
