@@ -20,7 +20,10 @@ table top, looking away from the object, and these few bridges gave 60-85% of th
 so the camera looks at the object (at its centre, or along the estimated surface normal, which is
 what Eq. 5 and the MOE measure) while the arm reconfigures, stays above the table and off the
 object; with w_d > 0 (surface points given) it also holds the standoff d*, so a reconfiguration
-sweeps the camera along the object at d* instead of away from it (Eq. 3's e_dist). Every Adam step
+sweeps the camera along the object at d* instead of away from it (Eq. 3's e_dist). w_d acts on the
+bridges that turn some joint by at least `hold_min_travel` between their ends (the branch switches
+proper); the others, mostly one or two waypoints where an IK step exceeds `max_step`, are shaped
+without it and look at the centre, since holding d* there would add a spike. Every Adam step
 is projected onto the joint limits. Afterwards, steps larger than `max_step` are split again by linear
 interpolation.
 """
@@ -173,7 +176,8 @@ def look_at_bridges(
     the camera keeps looking at the nearest of `surface_points` (M, 3) [m] (the prior's surface), or
     at `center` (3,) [m] without them; returns (q', original') like `bridge_jumps`, with the
     waypoints of the input path unchanged and more bridge waypoints where the steps grew. d_star [m]:
-    the standoff that `config.standoff_weight` > 0 holds (then surface_points are needed)."""
+    the standoff that `config.standoff_weight` > 0 holds on the bridges turning a joint by at least
+    `config.hold_min_travel` [rad] (then surface_points are needed)."""
     q = np.asarray(q, np.float64)
     original = np.asarray(original, bool)
     if q.ndim != 2 or original.shape != (len(q),):
