@@ -146,8 +146,12 @@ METHODS: dict[str, Method] = {
         Method("ours-paper", "Ours, paper's window (20)", plan_ours, replans=True, paper_window=True),
         Method("ours-held-bridges", "Ours, bridges held at d*", plan_ours, replans=True, bridge=HELD_BRIDGES),
         Method("ours-no-replan", "Ours without replanning", plan_ours, replans=False),
-        Method("dm-osvp-video", "DM-OSVP, our path and video", baselines.plan_dm_osvp, False, bridge=CENTRE_BRIDGES),
-        Method("ma-scvp-video", "MA-SCVP, our path and video", baselines.plan_ma_scvp, False, bridge=CENTRE_BRIDGES),
+        Method(
+            "dm-osvp-video", "DM-OSVP, our path and video", baselines.plan_dm_osvp, replans=False, bridge=CENTRE_BRIDGES
+        ),
+        Method(
+            "ma-scvp-video", "MA-SCVP, our path and video", baselines.plan_ma_scvp, replans=False, bridge=CENTRE_BRIDGES
+        ),
     )
 }
 #: Each method's title in table.md (`display` of `osvp_jax.campaign.format_table`), in METHODS' order.

@@ -472,12 +472,11 @@ def test_bridge_standoff_holds_only_the_long_reconfigurations(robot):
     q_c = q_b + np.array([0.0, 0.0, 0.0, 0.0, 0.15, 0.0, 0.0])
     qb, orig = bridge_jumps(np.stack([q_a, q_a, q_b, q_b, q_c, q_c]), 0.1)
     held = BridgeConfig(standoff_weight=1e4)
-    runs = [
+    all_held, selective = (
         look_at_bridges(robot, qb, orig, c, 0.0, 0.1, cfg, surface_points=surface, d_star=d_star)[0]
         for cfg in (held, dataclasses.replace(held, hold_min_travel=0.5))
-    ]
+    )
     centre, _ = look_at_bridges(robot, qb, orig, c, 0.0, 0.1, BridgeConfig())
-    all_held, selective = runs
     k = int(np.flatnonzero((np.abs(selective - q_b).max(1) == 0))[0])  # q_b: the first bridge's end
     assert len(selective) > k + 2 and len(all_held) > k
     np.testing.assert_allclose(selective[:k], all_held[:k], atol=1e-5)
