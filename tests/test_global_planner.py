@@ -465,23 +465,43 @@ def test_bridge_standoff_holds_the_camera_at_d_star(robot):
 
 def test_bridge_standoff_holds_only_the_long_reconfigurations(robot):
     """hold_min_travel: the bridge that turns a joint by 1.2 rad is held at d* exactly as with every
-    bridge held; the one of 0.15 rad is shaped as without w_d (looking at the centre)."""
+    bridge held (at held_look_weight, where given); the one of 0.15 rad is shaped as without w_d
+    (looking at the centre, at look_weight)."""
     from osvp_jax.path import BridgeConfig, bridge_jumps, look_at_bridges
 
     q_a, q_b, surface, c, d_star = _standoff_case(robot)
     q_c = q_b + np.array([0.0, 0.0, 0.0, 0.0, 0.15, 0.0, 0.0])
     qb, orig = bridge_jumps(np.stack([q_a, q_a, q_b, q_b, q_c, q_c]), 0.1)
     held = BridgeConfig(standoff_weight=1e4)
-    all_held, selective = (
+    all_held, selective, selective_look = (
         look_at_bridges(robot, qb, orig, c, 0.0, 0.1, cfg, surface_points=surface, d_star=d_star)[0]
-        for cfg in (held, dataclasses.replace(held, hold_min_travel=0.5))
+        for cfg in (
+            held,
+            dataclasses.replace(held, hold_min_travel=0.5),
+            dataclasses.replace(held, hold_min_travel=0.5, held_look_weight=1e3),
+        )
     )
     centre, _ = look_at_bridges(robot, qb, orig, c, 0.0, 0.1, BridgeConfig())
-    k = int(np.flatnonzero((np.abs(selective - q_b).max(1) == 0))[0])  # q_b: the first bridge's end
-    assert len(selective) > k + 2 and len(all_held) > k
-    np.testing.assert_allclose(selective[:k], all_held[:k], atol=1e-5)
-    np.testing.assert_allclose(selective[k:], centre[len(centre) - len(selective) + k :], atol=1e-5)
-    assert np.abs(selective[k + 2 :] - all_held[len(all_held) - len(selective) + k + 2 :]).max() > 1e-3
+    # the long bridge alone, held at w_look = 1e3 (optimized in a batch of one, as in selective_look)
+    q1, orig1 = bridge_jumps(np.stack([q_a, q_a, q_b, q_b]), 0.1)
+    alone_look, _ = look_at_bridges(
+        robot, q1, orig1, c, 0.0, 0.1, dataclasses.replace(held, look_weight=1e3), surface_points=surface, d_star=d_star
+    )
+
+    def split(Q):  # the first bridge (up to q_b) and the rest
+        k = int(np.flatnonzero(np.abs(Q - q_b).max(1) == 0)[0])
+        return Q[:k], Q[k:]
+
+    (long_sel, short_sel), (long_all, short_all) = split(selective), split(all_held)
+    assert len(short_sel) > 2 and len(short_all) > 2
+    np.testing.assert_allclose(long_sel, long_all, atol=1e-5)
+    np.testing.assert_allclose(short_sel, centre[len(centre) - len(short_sel) :], atol=1e-5)
+    assert np.abs(short_sel[2:] - short_all[len(short_all) - len(short_sel) + 2 :]).max() > 1e-3
+    # held_look_weight reaches the held bridge only
+    long_look, short_look = split(selective_look)
+    np.testing.assert_allclose(long_look, split(alone_look)[0], atol=1e-5)
+    assert len(long_look) != len(long_sel) or np.abs(long_look - long_sel).max() > 1e-3
+    np.testing.assert_array_equal(short_look, short_sel)
 
 
 def test_bridge_energy_gradient_matches_finite_differences(x64):

@@ -56,6 +56,7 @@ class BridgeConfig:
     n_targets: int = 1024  # surface points the look-at targets are drawn from (a static shape)
     standoff_weight: float = 0.0  # w_d [1/m^2]: pull to d* from the target surface point; 0: off
     hold_min_travel: float = 0.0  # [rad] w_d acts only on bridges that turn some joint at least this far
+    held_look_weight: float | None = None  # w_look on the bridges that w_d holds; None: look_weight
 
     def __post_init__(self):
         for name in (
@@ -69,6 +70,8 @@ class BridgeConfig:
         ):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BridgeConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.held_look_weight is not None and not self.held_look_weight >= 0:
+            raise ValueError(f"BridgeConfig.held_look_weight must be >= 0 or None, got {self.held_look_weight}")
         if not (self.learning_rate > 0 and isinstance(self.n_steps, int) and self.n_steps >= 1):
             raise ValueError(
                 f"BridgeConfig needs learning_rate > 0 and an int n_steps >= 1, got "
@@ -194,8 +197,13 @@ def look_at_bridges(
     # looking at the centre (the given surface points only where nothing is held)
     travel = np.array([np.abs(q[e] - q[s - 1]).max() for s, e in runs])
     held = travel >= config.hold_min_travel if config.standoff_weight > 0 else np.zeros(len(runs), bool)
-    free = dataclasses.replace(config, standoff_weight=0.0, hold_min_travel=0.0)
-    groups = ((held, config, surface_points), (~held, free, surface_points if config.standoff_weight == 0 else None))
+    free = dataclasses.replace(config, standoff_weight=0.0, hold_min_travel=0.0, held_look_weight=None)
+    held_look = config.look_weight if config.held_look_weight is None else config.held_look_weight
+    held_config = dataclasses.replace(config, look_weight=held_look, held_look_weight=None)
+    groups = (
+        (held, held_config, surface_points),
+        (~held, free, surface_points if config.standoff_weight == 0 else None),
+    )
     out = [None] * len(runs)
     for group, group_config, points in groups:
         index = np.flatnonzero(group)
