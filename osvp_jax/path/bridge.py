@@ -23,9 +23,10 @@ object; with w_d > 0 (surface points given) it also holds the standoff d*, so a 
 sweeps the camera along the object at d* instead of away from it (Eq. 3's e_dist). w_d acts on the
 bridges that turn some joint by at least `hold_min_travel` between their ends (the branch switches
 proper); the others, mostly one or two waypoints where an IK step exceeds `max_step`, are shaped
-without it and look at the centre, since holding d* there would add a spike. Every Adam step
-is projected onto the joint limits. Afterwards, steps larger than `max_step` are split again by linear
-interpolation.
+without it and look at the centre, since holding d* there would add a spike. The held bridges may
+weigh the look term more (`held_look_weight`): where the joint limits keep one from d*, w_d alone
+would turn the camera away from the object. Every Adam step is projected onto the joint limits.
+Afterwards, steps larger than `max_step` are split again by linear interpolation.
 """
 
 from __future__ import annotations
