@@ -130,9 +130,8 @@ class PipelineConfig:
     # [m] the reconstruction is M_c's surface within this of an observed point (sdf.observed_part); None: all of it
     reconstruction_radius: float | None = 0.01
     max_bridge_step: float = 0.1  # [rad] steps of the initial joint path larger than this are bridged (bridge_jumps)
-    # bridges that look at the object (path.look_at_bridges); those that turn a joint >= 1.5 rad hold d*, looking at
-    # w_look 1e3; None: linear
-    bridge: BridgeConfig | None = BridgeConfig(standoff_weight=1e4, hold_min_travel=1.5, held_look_weight=1e3)
+    # bridges that look at the object (path.look_at_bridges); those that turn a joint >= 1.5 rad hold d*; None: linear
+    bridge: BridgeConfig | None = BridgeConfig(standoff_weight=1e4, hold_min_travel=1.5)
     max_waypoints: int = 1024  # longer initial paths are an error (raise spacing)
     online_views: OnlineViewsConfig | None = None  # views added online for unseen surface; None: the planned ones only
 
