@@ -4,6 +4,7 @@ against analytic area fractions on a sphere."""
 from __future__ import annotations
 
 import dataclasses
+import types
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import trimesh
 
 from osvp_jax.frames import Frame, Intrinsics
 from osvp_jax.pipeline import Execution, OnlineViewsConfig, surface_estimate
-from osvp_jax.pipeline.online_views import concatenate
+from osvp_jax.pipeline.online_views import concatenate, views_reached
 
 R = 0.1  # [m] sphere radius
 
@@ -113,6 +114,21 @@ def test_concatenate_joins_two_executions_at_the_shared_pose():
     assert len(ab.q_initial) == 5 + 4 and len(ab.e_dist_model) == 9 and ab.stopped == a_stop.stopped
     np.testing.assert_array_equal(ab.waypoint_index[8:], b.waypoint_index[1:] + 5)
     np.testing.assert_array_equal(ab.q_initial[5:], b.q_initial)
+
+
+def test_views_reached_counts_the_views_before_the_stop():
+    # 6 IK waypoints with bridges inserted after the 2nd and the 4th: q has 9 waypoints; the views
+    # are poses 0 (the start), 2, 4 and 5, i.e. waypoints 0, 3, 6 and 8 of q
+    original = np.array([True, True, False, True, True, False, False, True, True])
+    poses = types.SimpleNamespace(view_index=np.array([0, 2, 4, 5]))
+    path = types.SimpleNamespace(poses=poses, original=original)
+    done = _execution(9, 12, 2, 0.0)  # its last pose is on waypoint 8
+    assert views_reached(path, done) == 3
+    for last, reached in ((2, 0), (3, 1), (7, 2), (8, 3)):
+        stop = dataclasses.replace(
+            done, waypoint_index=np.minimum(np.arange(12), last), stopped=f"stopped before waypoint {last + 1}"
+        )
+        assert views_reached(path, stop) == reached
 
 
 def test_config_rejects_bad_values():

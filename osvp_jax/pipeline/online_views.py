@@ -41,7 +41,7 @@ from osvp_jax.frames import Frame
 from osvp_jax.pipeline.config import OnlineViewsConfig, PipelineConfig
 from osvp_jax.pipeline.execute import Capture, Execution, execute_path
 from osvp_jax.pipeline.perception import FreeSpaceCarving, ObservedPoints
-from osvp_jax.pipeline.views_path import PlanningError, path_through_views, reach_check
+from osvp_jax.pipeline.views_path import PlanningError, ViewsPath, path_through_views, reach_check
 from osvp_jax.planner import Prior, plan_views
 from osvp_jax.sdf import OnlineMap, phi_at
 
@@ -203,6 +203,16 @@ def camera_path_length(robot: Robot, q: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
 
+def views_reached(path: ViewsPath, execution: Execution) -> int:
+    """How many of the path's views after its first (where the robot was) the execution of path.q
+    reached: all of them, or where the robot stopped, those up to its last waypoint."""
+    view_waypoints = np.flatnonzero(path.original)[path.poses.view_index[1:]]
+    if not execution.stopped:
+        return len(view_waypoints)
+    last = int(execution.waypoint_index[-1]) if len(execution.waypoint_index) else 0
+    return int(np.sum(view_waypoints <= last))
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class OnlineViews:
     """What the rounds added: the execution (planned path and added views), views added, their
@@ -317,12 +327,16 @@ def add_views(
         )
         execute_s += time.perf_counter() - t_exec
         execution = concatenate(execution, more)
+        reached = views_reached(path, more)
+        if more.stopped:  # count what was executed, not what was planned
+            length = camera_path_length(robot, more.q)
         used_m += length
-        n_added += keep - 1
+        n_added += reached
         messages.append(
             f"online views, round {round_i + 1}: estimated coverage {est.coverage:.3f}, "
-            f"{keep - 1} view{'s' if keep != 2 else ''} added for {int(est.targets.sum())} unobserved points "
+            f"{reached} view{'s' if reached != 1 else ''} added for {int(est.targets.sum())} unobserved points "
             f"({est.n_frontier} on M_c's frontier), {length:.2f} m"
+            + (f" (the robot stopped after {reached} of {keep - 1}: {more.stopped})" if more.stopped else "")
         )
         est, mesh = estimate()
     messages.append(f"online views: {n_added} added, {used_m:.2f} m; {stop}")
@@ -336,4 +350,12 @@ def _first_views(plan, k: int):
     )
 
 
-__all__ = ["OnlineViews", "SurfaceEstimate", "add_views", "concatenate", "footprint", "surface_estimate"]
+__all__ = [
+    "OnlineViews",
+    "SurfaceEstimate",
+    "add_views",
+    "concatenate",
+    "footprint",
+    "surface_estimate",
+    "views_reached",
+]
