@@ -118,7 +118,7 @@ def test_concatenate_joins_two_executions_at_the_shared_pose():
 
 def test_views_reached_counts_the_views_before_the_stop():
     # 6 IK waypoints with bridges inserted after the 2nd and the 4th: q has 9 waypoints; the views
-    # are poses 0 (the start), 2, 4 and 5, i.e. waypoints 0, 3, 6 and 8 of q
+    # are poses 0 (the start), 2, 4 and 5, i.e. waypoints 0, 3, 7 and 8 of q
     original = np.array([True, True, False, True, True, False, False, True, True])
     poses = types.SimpleNamespace(view_index=np.array([0, 2, 4, 5]))
     path = types.SimpleNamespace(poses=poses, original=original)
