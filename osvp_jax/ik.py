@@ -103,8 +103,9 @@ def _errors(robot, q, p_target, R_target, free_roll: bool):
     return pos, 2.0 * jnp.arcsin(jnp.clip(0.5 * chord, 0.0, 1.0))
 
 
-def solve_single(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWeights, config: IKConfig) -> IKResult:
-    """One IK solve (pure; batch it with vmap). p_target (3,) [m], R_target (3, 3), q_init, q_prev (n_dof,)."""
+def _levenberg_marquardt(robot: Robot, p_target, R_target, q_prev, weights: IKWeights, config: IKConfig):
+    """One target's solver as (init, step, finish): init(q_init) -> state, step(it, state) -> state
+    (one damped Gauss-Newton step), finish(state) -> IKResult."""
     free_roll = config.free_roll
     c, r, pw = weights.groove_c, weights.groove_r, weights.groove_p
     dgroove = jax.vmap(jax.grad(lambda x: losses.groove(x, losses.GrooveParams(c=c, r=r, p=pw))))
@@ -121,6 +122,9 @@ def solve_single(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWe
 
     sizes = (3, 3 if free_roll else 9, robot.n_dof)
     starts = np.cumsum((0,) + sizes)
+
+    def init(q_init):
+        return jnp.clip(q_init, robot.lower, robot.upper), jnp.asarray(weights.damping, q_init.dtype)
 
     def step(it, state):
         q, lam = state
@@ -146,32 +150,53 @@ def solve_single(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWe
         lam = jnp.where(better, jnp.maximum(lam / 3.0, 1e-7), jnp.minimum(lam * 4.0, 1e7))
         return q, lam
 
-    q0 = jnp.clip(q_init, robot.lower, robot.upper)
-    lam0 = jnp.asarray(weights.damping, q0.dtype)
-    q, _ = jax.lax.fori_loop(0, config.n_iters, step, (q0, lam0))
-    e = energy(q, weights)
-    pos, rot = _errors(robot, q, p_target, R_target, free_roll)
-    ok = (pos <= weights.tol_position) & (rot <= weights.tol_rotation)
-    return IKResult(q=q, position_error=pos, rotation_error=rot, objective=e, success=ok)
+    def finish(state):
+        q = state[0]
+        e = energy(q, weights)
+        pos, rot = _errors(robot, q, p_target, R_target, free_roll)
+        ok = (pos <= weights.tol_position) & (rot <= weights.tol_rotation)
+        return IKResult(q=q, position_error=pos, rotation_error=rot, objective=e, success=ok)
+
+    return init, step, finish
+
+
+def solve_single(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWeights, config: IKConfig) -> IKResult:
+    """One IK solve (pure; batch it with vmap). p_target (3,) [m], R_target (3, 3), q_init, q_prev (n_dof,)."""
+    init, step, finish = _levenberg_marquardt(robot, p_target, R_target, q_prev, weights, config)
+    return finish(jax.lax.fori_loop(0, config.n_iters, step, init(q_init)))
+
+
+def _solve_batched(robot, p_target, R_target, q_init, q_prev, weights, config, over_seeds: bool) -> IKResult:
+    """vmap(solve_single) over the targets (B,) and, with over_seeds, over the seeds q_init (S, n_dof)
+    shared by every target (leading axes (B, S)). The loop runs outside the vmap, which batches one
+    step rather than the loop (the same arithmetic; vmap of a loop takes seconds to trace)."""
+
+    def stage(k):
+        def one(p, R, qp, x, it):
+            parts = _levenberg_marquardt(robot, p, R, qp, weights, config)
+            return parts[1](it, x) if k == 1 else parts[k](x)
+
+        if over_seeds:
+            one = jax.vmap(one, in_axes=(None, None, None, 0, None))
+        return jax.vmap(one, in_axes=(0, 0, 0, None if over_seeds and k == 0 else 0, None))
+
+    init, step, finish = (stage(k) for k in range(3))
+    state = init(p_target, R_target, q_prev, q_init, 0)
+    state = jax.lax.fori_loop(0, config.n_iters, lambda it, s: step(p_target, R_target, q_prev, s, it), state)
+    return finish(p_target, R_target, q_prev, state, 0)
 
 
 @functools.partial(jax.jit, static_argnames="config")
 def solve(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWeights, config: IKConfig) -> IKResult:
     """Batched IK: p_target (B, 3), R_target (B, 3, 3), q_init and q_prev (B, n_dof) -> IKResult (B,)."""
-    return jax.vmap(lambda p, R, qi, qp: solve_single(robot, p, R, qi, qp, weights, config))(
-        p_target, R_target, q_init, q_prev
-    )
+    return _solve_batched(robot, p_target, R_target, q_init, q_prev, weights, config, over_seeds=False)
 
 
 @functools.partial(jax.jit, static_argnames="config")
 def solve_seeds(robot: Robot, p_target, R_target, seeds, q_prev, weights: IKWeights, config: IKConfig) -> IKResult:
     """Every target from every seed: p_target (B, 3), R_target (B, 3, 3), seeds (S, n_dof),
     q_prev (B, n_dof) -> IKResult with leading axes (B, S)."""
-
-    def per_target(p, R, qp):
-        return jax.vmap(lambda s: solve_single(robot, p, R, s, qp, weights, config))(seeds)
-
-    return jax.vmap(per_target)(p_target, R_target, q_prev)
+    return _solve_batched(robot, p_target, R_target, seeds, q_prev, weights, config, over_seeds=True)
 
 
 def random_seeds(robot: Robot, key: jax.Array, n: int) -> jax.Array:
