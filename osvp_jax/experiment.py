@@ -293,7 +293,7 @@ def path_metrics(q, T_world_cam, robot, gt: world.GroundTruth, d_star: float) ->
     clearance = violations = math.nan
     if robot is not None:
         centers = np.asarray(robot.sphere_centers(jnp.asarray(q, robot.lower.dtype)))
-        clearance = metrics.clearance(centers, robot.sphere_radii, gt.sdf)
+        clearance = metrics.clearance(centers, robot.sphere_radii, gt)
         violations = int((~np.asarray(robot.within_limits(np.asarray(q), 1e-6))).sum())
     return {
         "path_length_m": metrics.path_length(p),

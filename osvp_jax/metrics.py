@@ -71,9 +71,19 @@ def clearances(sphere_centers, sphere_radii, sdf: ArrayFn) -> np.ndarray:
     return (phi - r).min(axis=1)
 
 
-def clearance(sphere_centers, sphere_radii, sdf: ArrayFn) -> float:
-    """The least clearance over all poses (see `clearances`) [m]; negative: the robot touched the object."""
-    return float(clearances(sphere_centers, sphere_radii, sdf).min())
+def clearance(sphere_centers, sphere_radii, sdf) -> float:
+    """The least clearance over all poses (see `clearances`) [m]; negative: the robot touched the object.
+    sdf: a function of points, or an object with `least_sdf(points, offsets)` (min phi - offset, e.g.
+    `world.GroundTruth`, which skips the exact search for spheres far from the object)."""
+    if not hasattr(sdf, "least_sdf"):
+        return float(clearances(sphere_centers, sphere_radii, sdf).min())
+    c = np.asarray(sphere_centers, np.float64)
+    r = np.asarray(sphere_radii, np.float64).reshape(-1)
+    if c.ndim != 3 or c.shape[1:] != (len(r), 3):
+        raise ValueError(f"sphere_centers must have shape (N, {len(r)}, 3) for {len(r)} radii, got {c.shape}")
+    if len(c) == 0:
+        raise ValueError("sphere_centers holds no pose")
+    return float(sdf.least_sdf(_points(c.reshape(-1, 3), "sphere_centers"), np.tile(r, len(c))))
 
 
 def pdsa(n_surface_rays: int, surface_area_m2: float) -> float:

@@ -415,3 +415,30 @@ def test_every_benchmark_object_loads_and_renders():
         assert frame.valid().mean() > 0.02, name  # the object fills part of the image
         points, _ = backproject(frame, stride=3)
         assert np.abs(world.GroundTruth.from_scene(scene).sdf(points)).max() < 1e-3, name
+
+
+@pytest.mark.parametrize("closed", [True, False])
+def test_least_sdf_equals_the_minimum_of_the_exact_sdf(closed):
+    """least_sdf prunes points outside the bounding box whose bound cannot win; its value must be the
+    exact minimum of sdf - offset, bit for bit, with the minimum set inside, near or far."""
+    mesh = world.load_object("toy_duck").mesh
+    if not closed:
+        mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[: len(mesh.faces) // 2], process=False)
+    gt = world.GroundTruth(mesh)
+    assert gt.closed == closed
+    rng = np.random.default_rng(0)
+    lo, hi = mesh.bounds
+    centre, size = (lo + hi) / 2, float(np.max(hi - lo))
+    points = np.concatenate(
+        [
+            centre + rng.normal(0.0, 3.0 * size, (300, 3)),  # mostly far outside the box
+            rng.uniform(lo, hi, (100, 3)),  # inside the box: inside and outside the mesh
+            gt.surface_samples(50, seed=1)[0] + rng.normal(0.0, 0.002, (50, 3)),  # near the surface
+        ]
+    )
+    offsets = rng.uniform(0.0, 0.1, len(points))
+    phi = gt.sdf(points)
+    for off in (offsets, 0.0, np.where(np.arange(len(points)) == 7, -10.0, offsets)):  # a far point wins
+        assert gt.least_sdf(points, off) == (phi - off).min()
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        gt.least_sdf(points[:, :2])

@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 
 _ON_SURFACE_M = 1e-7  # below this distance a point counts as on the surface (normal = pseudo-normal)
 _CHUNK = 32768
+_LEAST_BATCH = 256  # points refined at a time by `least_sdf`, nearest bound first
 
 
 class SurfaceQuery(NamedTuple):
@@ -166,8 +167,47 @@ class GroundTruth:
         points, face = trimesh.sample.sample_surface(self.mesh, int(n), seed=seed)
         return np.asarray(points, np.float64), self._face_normal[face]
 
+    def least_sdf(self, points, offsets=0.0) -> float:
+        """min_i sdf(p_i) - offset_i [m] over points (N, 3) and offsets (N,) or a scalar: exactly the
+        value of `(self.sdf(points) - offsets).min()`. On a closed mesh a point outside the mesh's
+        bounding box lies outside, so its sdf is at least its distance bound: such points are refined
+        in the order of their bounds, until the next bound cannot beat the least value found (robot
+        spheres far from the object then cost a KD-tree query each, not a search over the triangles
+        near them)."""
+        p = np.asarray(points, np.float64)
+        if p.ndim != 2 or p.shape[1] != 3 or len(p) == 0:
+            raise ValueError(f"points must have shape (N, 3) with N >= 1, got {p.shape}")
+        if not np.isfinite(p).all():
+            raise ValueError("points must be finite (found NaN or inf)")
+        off = np.broadcast_to(np.asarray(offsets, np.float64), (len(p),))
+        lo, hi = self.mesh.bounds
+        least, far = np.inf, []
+        for i in range(0, len(p), _CHUNK):
+            pc, oc = p[i : i + _CHUNK], off[i : i + _CHUNK]
+            nearest = self._nearest(pc)
+            dist, bound = nearest[0], nearest[4]
+            out = self.closed & (bound < dist) & np.any((pc < lo) | (pc > hi), axis=1)
+            if (~out).any():
+                phi = self._exact(pc[~out], *(x[~out] for x in nearest))[0]
+                least = min(least, float((phi - oc[~out]).min()))
+            far.append((pc[out], oc[out], [x[out] for x in nearest], np.minimum(dist, bound)[out] - oc[out]))
+        pc, oc, lower = (np.concatenate([f[k] for f in far]) for k in (0, 1, 3))
+        nearest = [np.concatenate([f[2][k] for f in far]) for k in range(5)]
+        order = np.argsort(lower, kind="stable")
+        for i in range(0, len(order), _LEAST_BATCH):
+            rows = order[i : i + _LEAST_BATCH]
+            if lower[rows[0]] >= least:  # no point left can go below the least value found
+                break
+            phi = self._exact(pc[rows], *(x[rows] for x in nearest))[0]
+            least = min(least, float((phi - oc[rows]).min()))
+        return least
+
     def _query_flat(self, p):
-        dist, closest, region, face, bound = self._nearest(p)
+        return self._exact(p, *self._nearest(p))
+
+    def _exact(self, p, dist, closest, region, face, bound):
+        """Signed distance, normal, closest point and face from `_nearest`'s candidates (its arrays,
+        updated in place): points without the certificate are refined."""
         uncertain = np.nonzero(bound < dist)[0]
         for i in range(0, len(uncertain), 1024):  # not certified: all triangles that could be closer
             rows = uncertain[i : i + 1024]
