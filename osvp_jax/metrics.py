@@ -57,16 +57,22 @@ def moe(T_world_cam, normals: ArrayFn) -> float:
     return float(orientation_errors(T_world_cam, normals).mean())
 
 
-def clearances(sphere_centers, sphere_radii, sdf: ArrayFn) -> np.ndarray:
-    """Per pose, the robot's clearance from the true object: min_s phi(c_s) - r_s over its collision
-    spheres (centres (N, S, 3), radii (S,)) [m]; negative where a sphere reaches into the object.
-    Not one of the paper's metrics: it checks what the collision term of Sec. IV-D.d is there for."""
+def _spheres(sphere_centers, sphere_radii) -> tuple[np.ndarray, np.ndarray]:
+    """Sphere centres (N, S, 3) and radii (S,) as float64, checked."""
     c = np.asarray(sphere_centers, np.float64)
     r = np.asarray(sphere_radii, np.float64).reshape(-1)
     if c.ndim != 3 or c.shape[1:] != (len(r), 3):
         raise ValueError(f"sphere_centers must have shape (N, {len(r)}, 3) for {len(r)} radii, got {c.shape}")
     if len(c) == 0:
         raise ValueError("sphere_centers holds no pose")
+    return c, r
+
+
+def clearances(sphere_centers, sphere_radii, sdf: ArrayFn) -> np.ndarray:
+    """Per pose, the robot's clearance from the true object: min_s phi(c_s) - r_s over its collision
+    spheres (centres (N, S, 3), radii (S,)) [m]; negative where a sphere reaches into the object.
+    Not one of the paper's metrics: it checks what the collision term of Sec. IV-D.d is there for."""
+    c, r = _spheres(sphere_centers, sphere_radii)
     phi = np.asarray(sdf(_points(c.reshape(-1, 3), "sphere_centers")), np.float64).reshape(c.shape[:2])
     return (phi - r).min(axis=1)
 
@@ -77,12 +83,7 @@ def clearance(sphere_centers, sphere_radii, sdf) -> float:
     `world.GroundTruth`, which skips the exact search for spheres far from the object)."""
     if not hasattr(sdf, "least_sdf"):
         return float(clearances(sphere_centers, sphere_radii, sdf).min())
-    c = np.asarray(sphere_centers, np.float64)
-    r = np.asarray(sphere_radii, np.float64).reshape(-1)
-    if c.ndim != 3 or c.shape[1:] != (len(r), 3):
-        raise ValueError(f"sphere_centers must have shape (N, {len(r)}, 3) for {len(r)} radii, got {c.shape}")
-    if len(c) == 0:
-        raise ValueError("sphere_centers holds no pose")
+    c, r = _spheres(sphere_centers, sphere_radii)
     return float(sdf.least_sdf(_points(c.reshape(-1, 3), "sphere_centers"), np.tile(r, len(c))))
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from osvp_jax import world
+from osvp_jax import metrics, world
 from osvp_jax.frames import Intrinsics, backproject
 from tests.conftest import shared_path
 
@@ -440,5 +440,7 @@ def test_least_sdf_equals_the_minimum_of_the_exact_sdf(closed):
     phi = gt.sdf(points)
     for off in (offsets, 0.0, np.where(np.arange(len(points)) == 7, -10.0, offsets)):  # a far point wins
         assert gt.least_sdf(points, off) == (phi - off).min()
+    centers, radii = points[:450].reshape(150, 3, 3), np.array([0.01, 0.02, 0.03])  # metrics' path through it
+    assert metrics.clearance(centers, radii, gt) == metrics.clearance(centers, radii, gt.sdf)
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         gt.least_sdf(points[:, :2])
