@@ -10,7 +10,8 @@ real-time factor, and whether the cached run's executed joint path is bit-identi
 Compilations are counted with `osvp_jax.compile_cache.CompileLog` (jax.monitoring events): "compiles"
 counts XLA compile requests, persistent-cache hits included ("hits"); "compile s" is the time in XLA's
 compiler or the cache read, "trace s" the tracing and lowering to MLIR before it. A stage's "run s" is
-its wall time minus both. The cache folder is a new temporary one unless --cache-dir is given
+its wall time minus both. It also lists the functions that take the most tracing and lowering in the
+cached run (what the persistent cache cannot save). The cache folder is a new temporary one unless --cache-dir is given
 (then it is used as it is, so the first run may hit too).
 """
 
@@ -70,6 +71,7 @@ def one_run(obj: str, method: str, seed: int, log) -> dict:
         "realtime_factor": out.metrics["realtime_factor"],
         "metrics": {k: out.metrics[k] for k in ("n_views", "path_length_m", "mde_m", "moe", "coverage")},
         "functions": {f"{stage} | {name}": n for (stage, name), n in log.functions.most_common()},
+        "trace_functions_s": {f"{stage} | {name}": t for (stage, name), t in log.trace_functions.most_common()},
         "_q": ex.q,
     }
 
@@ -182,6 +184,9 @@ def main(argv=None) -> int:
     print("most compiled in the first run (stage | function: compilations):")
     for name, n in list(records[0]["functions"].items())[:12]:
         print(f"  {name}: {n}")
+    print("most tracing and lowering in the cached run (stage | function: s; nested ones count in their caller too):")
+    for name, t in list(records[2]["trace_functions_s"].items())[:12]:
+        print(f"  {name}: {t:.2f}")
     print(f"cached run's executed joint path bit-identical to the first: {identical}")
     meta = {
         "backend": jax.default_backend(),

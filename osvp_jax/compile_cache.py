@@ -90,8 +90,9 @@ def deterministic_gpu() -> bool:
 class CompileLog:
     """Counts XLA compilations while open (a context manager), in total and per `stage` label:
     compiles (requests, persistent-cache hits included), cache_hits, compile_s (XLA compile or cache
-    read [s]) and trace_s (tracing and lowering [s]); functions: compiles per (stage, function name).
-    Set `stage` to attribute what follows to it."""
+    read [s]) and trace_s (tracing and lowering [s]); functions: compiles per (stage, function name);
+    trace_functions: tracing and lowering [s] per (stage, function name), nested jitted functions
+    counted in their own name and again in their caller's. Set `stage` to attribute what follows to it."""
 
     stage: str = "-"
     compiles: int = 0
@@ -100,6 +101,7 @@ class CompileLog:
     trace_s: float = 0.0
     per_stage: dict = dataclasses.field(default_factory=dict)
     functions: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    trace_functions: collections.Counter = dataclasses.field(default_factory=collections.Counter)
 
     def _row(self) -> dict:
         return self.per_stage.setdefault(self.stage, {"compiles": 0, "cache_hits": 0, "compile_s": 0.0, "trace_s": 0.0})
@@ -113,6 +115,8 @@ class CompileLog:
             row["compiles"] += 1
             row["compile_s"] += duration
         elif event in (TRACE_EVENT, LOWER_EVENT):
+            name = str(kwargs.get("fun_name", "?"))
+            self.trace_functions[self.stage, name.removeprefix("jit(").removesuffix(")")] += duration
             self.trace_s += duration
             self._row()["trace_s"] += duration
 

@@ -85,5 +85,7 @@ def test_compile_log_counts_compilations_per_stage():
         f(x9).block_until_ready()  # a new shape compiles again
     assert log.per_stage["a"]["compiles"] == 1 and log.per_stage["b"]["compiles"] == 1
     assert log.compiles == 2 and log.compile_s > 0
+    assert set(log.trace_functions) == {("a", "<lambda>"), ("b", "<lambda>")}  # traced once per shape
+    assert sum(log.trace_functions.values()) == pytest.approx(log.trace_s)
     f(x11).block_until_ready()  # after exit: not counted
     assert log.compiles == 2
