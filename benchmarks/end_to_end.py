@@ -11,8 +11,8 @@ Compilations are counted with `osvp_jax.compile_cache.CompileLog` (jax.monitorin
 counts XLA compile requests, persistent-cache hits included ("hits"); "compile s" is the time in XLA's
 compiler or the cache read, "trace s" the tracing and lowering to MLIR before it. A stage's "run s" is
 its wall time minus both. It also lists the functions that take the most tracing and lowering in the
-cached run (what the persistent cache cannot save). The cache folder is a new temporary one unless --cache-dir is given
-(then it is used as it is, so the first run may hit too).
+cached run (what the persistent cache cannot save). The cache folder is a new temporary one unless
+--cache-dir is given (then it is used as it is, so the first run may hit too).
 """
 
 from __future__ import annotations
