@@ -21,7 +21,6 @@ This module is the IK core shared by the planner's reachability filter and `osvp
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
@@ -30,7 +29,7 @@ import numpy as np
 
 from kinematics import fk
 from kinematics.model import Robot
-from osvp_jax import losses
+from osvp_jax import losses, traced
 from osvp_jax.numerics import safe_norm
 
 
@@ -186,13 +185,13 @@ def _solve_batched(robot, p_target, R_target, q_init, q_prev, weights, config, o
     return finish(p_target, R_target, q_prev, state, 0)
 
 
-@functools.partial(jax.jit, static_argnames="config")
+@traced.jit(static_argnames="config")
 def solve(robot: Robot, p_target, R_target, q_init, q_prev, weights: IKWeights, config: IKConfig) -> IKResult:
     """Batched IK: p_target (B, 3), R_target (B, 3, 3), q_init and q_prev (B, n_dof) -> IKResult (B,)."""
     return _solve_batched(robot, p_target, R_target, q_init, q_prev, weights, config, over_seeds=False)
 
 
-@functools.partial(jax.jit, static_argnames="config")
+@traced.jit(static_argnames="config")
 def solve_seeds(robot: Robot, p_target, R_target, seeds, q_prev, weights: IKWeights, config: IKConfig) -> IKResult:
     """Every target from every seed: p_target (B, 3), R_target (B, 3, 3), seeds (S, n_dof),
     q_prev (B, n_dof) -> IKResult with leading axes (B, S)."""

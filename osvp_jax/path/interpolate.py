@@ -17,13 +17,13 @@ Near-parallel directions (sin theta ~ 0) fall back to a normalized lerp (double-
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from osvp_jax import traced
 from osvp_jax.numerics import safe_normalize
 
 
@@ -105,7 +105,7 @@ def interpolate_pose(T_a, T_b, center, t, exact_endpoints: bool = True):
     return p, jnp.stack([x, y, z], axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames="exact_endpoints")
+@traced.jit(static_argnames="exact_endpoints")
 def interpolate_batch(T_a, T_b, center, t, exact_endpoints: bool = True):
     """vmap of `interpolate_pose` over pose pairs and parameters: T_a, T_b (K, 4, 4), t (K,)."""
     return jax.vmap(lambda A, B, s: interpolate_pose(A, B, center, s, exact_endpoints))(T_a, T_b, t)

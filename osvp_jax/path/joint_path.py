@@ -11,7 +11,6 @@ silently kept as a success.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +19,7 @@ import numpy as np
 from kinematics import check_q
 from kinematics.model import Robot
 from osvp_jax import ik as ik_core
+from osvp_jax import traced
 from osvp_jax.path.interpolate import PosePath, padded_size
 
 
@@ -58,7 +58,7 @@ class JointPath:
         return bool(self.success.all())
 
 
-@functools.partial(jax.jit, static_argnames="config")
+@traced.jit(static_argnames="config")
 def _scan_path(robot, p, R, mask, q_start, weights, config: ik_core.IKConfig):
     def body(q_prev, xs):
         p_i, R_i, m_i = xs

@@ -32,6 +32,7 @@ import optax
 
 from kinematics import check_q, fk, jacobians
 from kinematics.model import Robot
+from osvp_jax import traced
 from osvp_jax.defaults import D_STAR
 from osvp_jax.replan import window as win_ops
 from osvp_jax.replan.analytic_sdf import as_sdf
@@ -124,12 +125,15 @@ def gradient_descent(learning_rate: float = 1e-3, max_norm: float | None = None)
     waypoint's gradient first (`clip_per_waypoint`), so that one step moves a waypoint by at most
     eta * max_norm even where a penalty is steep (a robot sphere deep below the table)."""
     if max_norm is None:
-        return optax.inject_hyperparams(optax.sgd)(learning_rate=learning_rate)
+        tx = optax.inject_hyperparams(optax.sgd)(learning_rate=learning_rate)
+    else:
 
-    def clipped_sgd(learning_rate, max_norm):
-        return optax.chain(clip_per_waypoint(max_norm), optax.sgd(learning_rate))
+        def clipped_sgd(learning_rate, max_norm):
+            return optax.chain(clip_per_waypoint(max_norm), optax.sgd(learning_rate))
 
-    return optax.inject_hyperparams(clipped_sgd)(learning_rate=learning_rate, max_norm=max_norm)
+        tx = optax.inject_hyperparams(clipped_sgd)(learning_rate=learning_rate, max_norm=max_norm)
+    # eta and max_norm live in the state, so the program depends only on whether it clips
+    return traced.named(tx, f"osvp_jax.replan.gradient_descent(clipped={max_norm is not None})")
 
 
 DEFAULT_OPTIMIZER = gradient_descent()
@@ -240,7 +244,7 @@ def path_errors(q_path, sdf, robot: Robot, d_star=D_STAR):
     return e_dist, e_orient
 
 
-path_errors_jit = jax.jit(path_errors)
+path_errors_jit = traced.jit(path_errors)
 
 
 class Replanner(NamedTuple):
@@ -322,13 +326,17 @@ def make_replanner(config: ReplanConfig = ReplanConfig(), optimizer: optax.Gradi
     step_jit = jax.jit(single)
     step_batched_jit = jax.jit(batched)
 
-    def loop(step_fn):
+    optimizer_key = traced.stable_key(optimizer)
+
+    def loop(step_fn, kind: str):
         def run(state, sdf, robot, params, n_steps):
             return jax.lax.fori_loop(0, n_steps, lambda _, s: step_fn(s, sdf, robot, params)[0], state)
 
-        return jax.jit(run)
+        if optimizer_key is None:  # an optimizer without a stable name: traced in every process
+            return jax.jit(run)
+        return traced.jit(run, key=f"{kind} {config!r} {optimizer_key}")
 
-    run_jit, run_batched_jit = loop(single), loop(batched)
+    run_jit, run_batched_jit = loop(single, "single"), loop(batched, "batched")
 
     def init(q_path, sdf, robot: Robot, params: ReplanParams = ReplanParams(), learning_rate=None) -> ReplanState:
         """Check q_path ((N, n) or (B, N, n) [rad], finite, within limits, N >= window) and the SDF, and

@@ -13,12 +13,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+from osvp_jax import traced
 from osvp_jax.sdf import query
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, cpu_network, isdf_network
 from osvp_jax.sdf.region import Region
 from osvp_jax.sdf.training import LossParams, SampleConfig, init_state, loss_params, make_optimizer
 
-OPTIMIZER = make_optimizer()  # one object: a static argument that never changes identity
+OPTIMIZER = traced.named(make_optimizer(), "osvp_jax.sdf.maps.OPTIMIZER")  # one object: a static argument
 
 
 @dataclasses.dataclass(frozen=True)

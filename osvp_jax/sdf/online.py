@@ -8,7 +8,6 @@ loss).
 
 from __future__ import annotations
 
-import functools
 import warnings
 from typing import NamedTuple
 
@@ -16,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from osvp_jax import traced
 from osvp_jax.frames import Frame
 from osvp_jax.sdf.maps import OPTIMIZER, MapConfig, SDFMap, cpu_preset, init_train_state
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, init_params
@@ -81,7 +81,7 @@ def _empty_replay(n_slots: int, config: MapConfig, key) -> _Replay:
         jnp.zeros((n_slots, R, 3)),
         jnp.zeros((n_slots, R, 3)),
         jnp.ones((n_slots, R)),
-        jnp.full((n_slots, R), BIG),
+        jnp.full((n_slots, R), BIG, jnp.ones(()).dtype),  # typed like its neighbours (not weakly typed)
         jnp.zeros((n_slots, R)),
         jnp.zeros((n_slots, R)),
         jnp.zeros((n_slots,), jnp.int32),
@@ -108,9 +108,7 @@ def _write(store: RayStore, slot, rays, count) -> RayStore:
     return RayStore(*(a.at[slot].set(r) for a, r in zip(store[:-1], rays)), store.count.at[slot].set(count))
 
 
-@functools.partial(
-    jax.jit, static_argnames=("net_cfg", "cfg", "keyframe_rays", "optimizer"), donate_argnames=("replay",)
-)
+@traced.jit(static_argnames=("net_cfg", "cfg", "keyframe_rays", "optimizer"), donate_argnames=("replay",))
 def _online_update(
     replay: _Replay,
     state: TrainState,

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from osvp_jax import traced
 from osvp_jax.numerics import safe_norm
 from osvp_jax.sdf.network import NetworkConfig, SDFParams, sdf
 
@@ -295,7 +296,7 @@ def _step(carry, key, params, store, recent, kf_mask, img, lp, net_cfg, cfg, opt
     return new_state, jnp.where(ok, loss, jnp.nan)
 
 
-@functools.partial(jax.jit, static_argnames=("net_cfg", "cfg", "optimizer"))
+@traced.jit(static_argnames=("net_cfg", "cfg", "optimizer"))
 def train_steps(
     state: TrainState,
     params: SDFParams,
