@@ -15,6 +15,7 @@ RANK = {
     "osvp_jax.files": 0,
     "osvp_jax.plots": 0,
     "osvp_jax.compile_cache": 0,
+    "osvp_jax.traced": 0,
     "osvp_jax.numerics": 0,
     "osvp_jax.defaults": 0,
     "osvp_jax.world": 1,
