@@ -82,6 +82,15 @@ def _static_key(value) -> str:
     return text
 
 
+def committed(tree):
+    """`tree` with every array leaf committed to the default device (numbers and NumPy arrays moved
+    there). An exported call compiles anew when its inputs' placement changes (committed or not), and
+    its outputs are committed; so are a plain jit's outputs from committed inputs. State that starts
+    uncommitted and later holds such outputs would otherwise compile its consumers twice."""
+    device = jax.config.jax_default_device or jax.devices()[0]
+    return jax.tree.map(lambda x: x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device), tree)
+
+
 def stable_key(value) -> str | None:
     """The name under which `value` keys a traced program in every process, or None if it has none."""
     try:
@@ -158,11 +167,7 @@ class _Jit:
         if entry is None:
             return self._plain(args, kwargs)
         call, out_tree = entry
-        # An exported call compiles anew when its inputs' placement changes (committed or not); the
-        # outputs of one are committed, so commit every input to one device first.
-        device = jax.config.jax_default_device or jax.devices()[0]
-        leaves = [x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device) for x in leaves]
-        return jax.tree_util.tree_unflatten(out_tree, call(*leaves))
+        return jax.tree_util.tree_unflatten(out_tree, call(*committed(leaves)))
 
     def _plain(self, args, kwargs):
         self.used_plain = True
@@ -245,4 +250,4 @@ def jit(fun=None, *, static_argnames=(), donate_argnames=(), key: str = ""):
     return _Jit(fun, static_argnames, donate_argnames, key)
 
 
-__all__ = ["jit", "named", "stable_key"]
+__all__ = ["committed", "jit", "named", "stable_key"]

@@ -341,6 +341,21 @@ def test_step_budget_carries_keyframe_steps_over():
         S.OnlineMap(_region(shape), _scheduled(max_steps_per_update=-1))
 
 
+def test_submitted_frames_train_the_map_as_updates_do():
+    """OnlineMap.submit (no wait; the steps owed pass from one update to the next on the device) gives
+    the map and the step count of update, bit for bit, under a budget that carries steps over."""
+    shape = sc.Sphere()
+    frames = sc.views(shape, 3, 40, 30)
+    cfg = _scheduled(max_steps_per_update=CFG.schedule.steps_frame)
+    waited, streamed = (S.OnlineMap(_region(shape), cfg, jax.random.key(0)) for _ in range(2))
+    infos = [waited.update(f) for f in frames]
+    assert all(streamed.submit(f) for f in frames)
+    assert streamed.pending_steps == waited.pending_steps == infos[-1].pending > 0
+    assert streamed.n_keyframes == waited.n_keyframes and streamed.n_frames == 3
+    x = jnp.asarray(shape.center) + jnp.linspace(-0.1, 0.1, 30).reshape(10, 3)
+    assert np.asarray(streamed.map.phi(x)).tobytes() == np.asarray(waited.map.phi(x)).tobytes()
+
+
 def test_keyframes_beyond_max_replace_all_but_the_first():
     """With every frame a keyframe and 2 keyframe slots: the first keyframe stays, later ones take the
     second slot; a map taken before an update stays usable (the update donates only the ray store)."""

@@ -400,10 +400,10 @@ def execute_path(
                 t_m = time.perf_counter()
                 with warnings.catch_warnings():  # counted in the messages instead of one warning per frame
                     warnings.simplefilter("ignore", UserWarning)
-                    info = online_map.update(frame)
+                    used = online_map.submit(frame)  # the map trains while the arm moves on
                 if replan:  # the carved prior feeds only the replanner's SDF
                     carving.add(frame)
-                if info.used:
+                if used:
                     observed.add(frame)
                 else:
                     counts["skipped"] += 1

@@ -198,13 +198,14 @@ class OnlineMap:
         self.region = region
         c = self.config
         self.n_slots = c.samples.n_recent + c.schedule.max_keyframes
-        params = init_params(c.network, k_init, region.center, region.half_extent)
-        self._params = params
-        self._state = init_train_state(params, c, self.n_slots)
-        self._replay = _empty_replay(self.n_slots, c, k_updates)
+        params = traced.committed(init_params(c.network, k_init, region.center, region.half_extent))
+        self._params = params  # committed, like the updates' outputs: a fresh map and a trained one share programs
+        self._state = traced.committed(init_train_state(params, c, self.n_slots))
+        self._replay = traced.committed(_empty_replay(self.n_slots, c, k_updates))
         self.n_frames = 0
         self._n_keyframes = 0
         self._pending = 0
+        self._info = None  # the last update's numbers on the device, not yet read (see submit)
         self._lp = c.loss.params()
         self._schedule = update_schedule(c, budget)
         self._no_image = _dummy_image()
@@ -223,6 +224,7 @@ class OnlineMap:
     @property
     def pending_steps(self) -> int:
         """Training steps owed to the frames so far and not yet run (see MapConfig.schedule.max_steps_per_update)."""
+        self._sync()
         return self._pending
 
     @property
@@ -231,30 +233,47 @@ class OnlineMap:
 
     @property
     def n_keyframes(self) -> int:
+        self._sync()
         return self._n_keyframes
 
     def update(self, frame: Frame) -> UpdateInfo:
         """Learn from one more frame (incremental). Returns UpdateInfo; skips bad frames with a warning."""
-        c = self.config
-        try:
-            _, rays, _ = frame_rays(frame, self.region, c, self._rng, closing=False, image=False)
-        except BadFrameError as err:
-            warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=2)
-            return UpdateInfo(False, False, 0, float("nan"), float("nan"), self._pending)
-        self._replay, self._state, info = self._device_update(self._replay, rays.packed, self._pending, self._schedule)
-        loss, is_kf, steps, n_explained, pending, n_kf = np.asarray(info).tolist()
-        self.n_frames += 1
-        self._pending, self._n_keyframes = int(pending), int(n_kf)
-        return UpdateInfo(True, bool(is_kf), int(steps), loss, n_explained / c.schedule.keyframe_rays, self._pending)
+        if not self.submit(frame, stacklevel=3):
+            return UpdateInfo(False, False, 0, float("nan"), float("nan"), self.pending_steps)
+        return self._sync()
 
-    def _device_update(self, replay: _Replay, frame: np.ndarray, pending: int, schedule: UpdateSchedule):
+    def submit(self, frame: Frame, stacklevel: int = 2) -> bool:
+        """`update` without waiting for it: the update runs in the background (JAX's asynchronous
+        dispatch) while the caller goes on, and the map's next use waits for it. Returns whether the
+        frame was used (False: skipped with a warning)."""
+        try:
+            _, rays, _ = frame_rays(frame, self.region, self.config, self._rng, closing=False, image=False)
+        except BadFrameError as err:
+            warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=stacklevel)
+            return False
+        pending = self._pending if self._info is None else self._info[4].astype(jnp.int32)
+        self._replay, self._state, self._info = self._device_update(self._replay, rays.packed, pending, self._schedule)
+        self.n_frames += 1
+        return True
+
+    def _sync(self) -> UpdateInfo | None:
+        """Wait for the last submitted update and read its numbers (None if there is none to read)."""
+        if self._info is None:
+            return None
+        loss, is_kf, steps, n_explained, pending, n_kf = np.asarray(self._info).tolist()
+        self._info = None
+        self._pending, self._n_keyframes = int(pending), int(n_kf)
+        explained = n_explained / self.config.schedule.keyframe_rays
+        return UpdateInfo(True, bool(is_kf), int(steps), loss, explained, self._pending)
+
+    def _device_update(self, replay: _Replay, frame: np.ndarray, pending, schedule: UpdateSchedule):
         c = self.config
         return _online_update(
             replay,
             self._state,
             self._params,
             frame,
-            np.int32(pending),
+            np.int32(pending) if isinstance(pending, int) else pending,
             schedule,
             self._lp,
             self._no_image,
@@ -291,6 +310,7 @@ class OnlineMap:
             raise ValueError("OnlineMap.train: no frame yet; call update(frame) first")
         if int(n_steps) < 0:
             raise ValueError(f"n_steps must be >= 0, got {n_steps}")
+        self._sync()
         self._pending = max(self._pending - int(n_steps), 0)
         self._key, key = jax.random.split(self._key)
         self._state, loss = self._train_steps(int(n_steps), key)
@@ -298,6 +318,6 @@ class OnlineMap:
 
     def catch_up(self) -> float:
         """Run the `pending_steps` now (e.g. when the robot stops); the loss of the last step (NaN if none)."""
-        if self._pending == 0:
+        if self.pending_steps == 0:
             return float("nan")
         return self.train(self._pending)
