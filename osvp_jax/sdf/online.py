@@ -181,6 +181,7 @@ class OnlineMap:
 
     The ray store stays on the device; an update is one jitted call (`_online_update`: keyframe test,
     slot choice, training) and one host sync, after the frame's rays are computed in NumPy.
+    `submit(frame)` is the update without the sync: the caller goes on while the map trains.
     """
 
     def __init__(self, region: Region, config: MapConfig | None = None, key=None, warm_up: bool = True):
