@@ -329,11 +329,10 @@ class _NoMap:
         self.region = Region(np.asarray(center, np.float64), np.full(3, 0.1))
         self.frames = 0
 
-    def update(self, frame):
-        from osvp_jax.sdf import UpdateInfo
-
+    def submit(self, frame) -> bool:
+        """OnlineMap.submit: whether the frame was used."""
         self.frames += 1
-        return UpdateInfo._make([False] + [None] * (len(UpdateInfo._fields) - 1))
+        return False
 
 
 def test_execution_moves_through_a_long_step_and_measures_it(robot):
@@ -513,10 +512,8 @@ class _RevealedSurface:
 
 
 class _AllUsed(_NoMap):
-    def update(self, frame):
-        from osvp_jax.sdf import UpdateInfo
-
-        return UpdateInfo._make([True] + [None] * (len(UpdateInfo._fields) - 1))
+    def submit(self, frame) -> bool:
+        return True
 
 
 def test_replanning_over_a_horizon_corrects_the_path_ahead_before_the_camera_gets_there(robot):

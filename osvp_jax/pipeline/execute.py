@@ -295,6 +295,8 @@ def execute_path(
     )
     w = params.weights
     params = params.with_weights(ten=w.ten * config.smoothness_scale, curv=w.curv * config.smoothness_scale)
+    # [s] map_update: the host's part (rays, carving, dispatch); the training runs on the device
+    # meanwhile, and whatever waits for the device next (mostly the replanner) waits for it too
     timings = {"replan": 0.0, "map_update": 0.0, "capture": 0.0}
     messages: list[str] = []
     e_dist = np.full(n, np.nan)
