@@ -1,14 +1,15 @@
 """`jit`: jax.jit whose traced and lowered programs are kept on disk (jax.export), beside JAX's
 persistent compilation cache, so that a new process skips tracing and lowering as well as XLA.
 
-    @functools.partial(traced.jit, static_argnames="config")
+    @traced.jit(static_argnames="config")
     def solve(robot, p, R, q0, q_prev, weights, config): ...
 
 JAX's persistent cache keeps compiled executables, but every process still traces each function
 to a jaxpr and lowers it to StableHLO before it can look the executable up: seconds for a
 Levenberg-Marquardt loop over a 7-joint arm. Here a call is keyed by the function, the repr of
 its static arguments, the pytree structure and the shapes and dtypes of its array arguments, the
-source of osvp_jax and kinematics, the JAX version, x64 and the backend. The first call with a key
+source of osvp_jax and kinematics, the JAX version, the JAX options that change a trace (x64,
+matmul precision, dtype promotion) and the backend. The first call with a key
 exports the function (`jax.export.export`) and writes the serialized program to
 `<compilation cache dir>/exported/`; later calls, in this process or a new one, deserialize it and
 run it through `jax.jit(exported.call)`, whose executable then comes from the persistent cache.
@@ -16,9 +17,10 @@ Without a cache folder the exported program lives in memory only. Every call of 
 runs the exported program, with or without the folder, so cached and uncached runs give
 bit-identical results.
 
-A call whose key cannot be written down stably (a static argument or pytree node whose repr holds
-a memory address, e.g. a closure) or whose function cannot be exported runs through plain jax.jit.
-`named(obj, name)` gives such a static argument (e.g. an optax optimizer) a stable name.
+A call inside another trace is inlined as by jax.jit. A call whose key cannot be written down
+stably (a static argument or pytree node whose repr holds a memory address, e.g. a closure) or
+whose function cannot be exported runs through plain jax.jit. `named(obj, name)` gives such a static
+argument (e.g. an optax optimizer) a stable name.
 """
 
 from __future__ import annotations
@@ -88,6 +90,8 @@ def committed(tree):
     its outputs are committed; so are a plain jit's outputs from committed inputs. State that starts
     uncommitted and later holds such outputs would otherwise compile its consumers twice."""
     device = jax.config.jax_default_device or jax.devices()[0]
+    if isinstance(device, str):  # a platform name
+        device = jax.devices(device)[0]
     return jax.tree.map(lambda x: x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device), tree)
 
 
@@ -175,7 +179,8 @@ class _Jit:
 
     def _key(self, statics, dynamic, flat, leaves) -> str:
         parts = [self.fun.__module__, self.fun.__qualname__, self.key, _source_hash(), jax.default_backend()]
-        parts.append(str(jax.config.jax_enable_x64))
+        c = jax.config
+        parts.append(f"{c.jax_enable_x64} {c.jax_default_matmul_precision} {c.jax_numpy_dtype_promotion}")
         parts += [f"{k}={_static_key(v)}" for k, v in sorted(statics.items())]
         parts += [f"{name}:{_tree_key(tree)}" for (name, _), (_, tree) in zip(dynamic, flat, strict=True)]
         for leaf in leaves:
