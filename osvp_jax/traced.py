@@ -42,7 +42,7 @@ SUBFOLDER = "exported"  # inside JAX's compilation cache folder
 PACKAGES = ("osvp_jax", "kinematics")  # their sources are part of every key
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")  # a repr that differs between processes
 _NAMES: dict[int, tuple[object, str]] = {}  # id(obj) -> (obj, its stable name); obj kept alive
-_PROGRAMS: dict[str, tuple | None] = {}  # key -> what _Jit.calls holds, shared by every instance
+_PROGRAMS: dict[str, tuple | None] = {}  # key -> (jitted exported call, out_tree), or None: use plain jit
 STATS = collections.Counter()  # programs "exported", "loaded" from disk, "unexported"; calls "unkeyed"
 
 
@@ -135,19 +135,19 @@ def _write(path: Path, data: bytes) -> None:
 class _Jit:
     """The callable that `jit` returns (see the module docstring)."""
 
-    def __init__(self, fun, static_argnames=(), donate_argnames=(), key: str = ""):
-        self.fun, self.key = fun, key
+    def __init__(self, fun, static_argnames=(), donate_argnames=(), key: tuple = ()):
+        self.fun, self.key = fun, tuple(key)
         self.static_argnames = (static_argnames,) if isinstance(static_argnames, str) else tuple(static_argnames)
         self.donate_argnames = (donate_argnames,) if isinstance(donate_argnames, str) else tuple(donate_argnames)
         self.signature = inspect.signature(fun)
         self.plain = jax.jit(fun, static_argnames=self.static_argnames, donate_argnames=self.donate_argnames)
-        self.calls: dict[str, tuple] = {}  # key -> (jitted exported call, out_tree), or None: use self.plain
+        self.keys: set[str] = set()  # the keys of this function's calls (their programs are in _PROGRAMS)
         self.used_plain = False  # whether a call went through self.plain
         functools.update_wrapper(self, fun)
 
     def _cache_size(self) -> int:
         """Distinct programs (exported and plain), as jax.jit's _cache_size counts compilations."""
-        exported = sum(1 for v in self.calls.values() if v is not None)
+        exported = sum(1 for k in self.keys if _PROGRAMS.get(k) is not None)
         return exported + (self.plain._cache_size() if self.used_plain else 0)
 
     def __call__(self, *args, **kwargs):
@@ -164,10 +164,10 @@ class _Jit:
         except _Unkeyable:
             STATS["unkeyed"] += 1
             return self._plain(args, kwargs)
-        entry = self.calls.get(key, False)
-        if entry is False:  # another instance (e.g. a second replanner of one config) may hold it
-            entry = _PROGRAMS[key] if key in _PROGRAMS else self._load_or_export(key, statics, dynamic, flat, leaves)
-            self.calls[key] = _PROGRAMS[key] = entry
+        if key not in _PROGRAMS:  # another instance (e.g. a second replanner of one config) may have made it
+            _PROGRAMS[key] = self._load_or_export(key, statics, dynamic, flat, leaves)
+        self.keys.add(key)
+        entry = _PROGRAMS[key]
         if entry is None:
             return self._plain(args, kwargs)
         call, out_tree = entry
@@ -178,7 +178,8 @@ class _Jit:
         return self.plain(*args, **kwargs)
 
     def _key(self, statics, dynamic, flat, leaves) -> str:
-        parts = [self.fun.__module__, self.fun.__qualname__, self.key, _source_hash(), jax.default_backend()]
+        parts = [self.fun.__module__, self.fun.__qualname__, _source_hash(), jax.default_backend()]
+        parts += [_static_key(v) for v in self.key]
         c = jax.config
         parts.append(f"{c.jax_enable_x64} {c.jax_default_matmul_precision} {c.jax_numpy_dtype_promotion}")
         parts += [f"{k}={_static_key(v)}" for k, v in sorted(statics.items())]
@@ -246,10 +247,11 @@ class _Jit:
         return jax.jit(call, donate_argnums=self._donated(dynamic, flat)), out_tree
 
 
-def jit(fun=None, *, static_argnames=(), donate_argnames=(), key: str = ""):
+def jit(fun=None, *, static_argnames=(), donate_argnames=(), key: tuple = ()):
     """jax.jit(fun, static_argnames=..., donate_argnames=...) whose traced program persists (module
-    docstring). Arguments are passed by name to `fun`, so it must not take *args. `key`: what else
-    the traced program depends on, for a closure (e.g. the config it was built from)."""
+    docstring). Arguments are passed by name to `fun`, so it must not take *args. `key`: the values
+    a closure's program also depends on (e.g. the config it was built from), keyed like static
+    arguments (one without a stable name sends the calls through plain jax.jit)."""
     if fun is None:
         return functools.partial(jit, static_argnames=static_argnames, donate_argnames=donate_argnames, key=key)
     return _Jit(fun, static_argnames, donate_argnames, key)

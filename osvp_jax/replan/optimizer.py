@@ -326,15 +326,11 @@ def make_replanner(config: ReplanConfig = ReplanConfig(), optimizer: optax.Gradi
     step_jit = jax.jit(single)
     step_batched_jit = jax.jit(batched)
 
-    optimizer_key = traced.stable_key(optimizer)
-
     def loop(step_fn, kind: str):
         def run(state, sdf, robot, params, n_steps):
             return jax.lax.fori_loop(0, n_steps, lambda _, s: step_fn(s, sdf, robot, params)[0], state)
 
-        if optimizer_key is None:  # an optimizer without a stable name: traced in every process
-            return jax.jit(run)
-        return traced.jit(run, key=f"{kind} {config!r} {optimizer_key}")
+        return traced.jit(run, key=(kind, config, optimizer))
 
     run_jit, run_batched_jit = loop(single, "single"), loop(batched, "batched")
 

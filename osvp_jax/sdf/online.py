@@ -239,14 +239,17 @@ class OnlineMap:
 
     def update(self, frame: Frame) -> UpdateInfo:
         """Learn from one more frame (incremental). Returns UpdateInfo; skips bad frames with a warning."""
-        if not self.submit(frame, stacklevel=3):
+        if not self._submit(frame, stacklevel=3):
             return UpdateInfo(False, False, 0, float("nan"), float("nan"), self.pending_steps)
         return self._sync()
 
-    def submit(self, frame: Frame, stacklevel: int = 2) -> bool:
+    def submit(self, frame: Frame) -> bool:
         """`update` without waiting for it: the update runs in the background (JAX's asynchronous
         dispatch) while the caller goes on, and the map's next use waits for it. Returns whether the
         frame was used (False: skipped with a warning)."""
+        return self._submit(frame, stacklevel=3)
+
+    def _submit(self, frame: Frame, stacklevel: int) -> bool:
         try:
             _, rays, _ = frame_rays(frame, self.region, self.config, self._rng, closing=False, image=False)
         except BadFrameError as err:
