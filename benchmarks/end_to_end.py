@@ -69,6 +69,7 @@ def one_run(obj: str, method: str, seed: int, log) -> dict:
         "n_waypoints": int(len(ex.q_initial)),
         "n_frames": int(len(ex.frame_index)),
         "realtime_factor": out.metrics["realtime_factor"],
+        "realtime_factor_moving": out.metrics["realtime_factor_moving"],
         "metrics": {k: out.metrics[k] for k in ("n_views", "path_length_m", "mde_m", "moe", "coverage")},
         "functions": {f"{stage} | {name}": n for (stage, name), n in log.functions.most_common()},
         "trace_functions_s": {f"{stage} | {name}": t for (stage, name), t in log.trace_functions.most_common()},
@@ -179,7 +180,7 @@ def main(argv=None) -> int:
         print(
             f"{rec['label']}: execution {rec['stages'].get('execution', {}).get('wall_s', float('nan')):.1f} s "
             f"({parts}; {rec['n_waypoints']} waypoints, {rec['n_frames']} frames), real-time factor "
-            f"{rec['realtime_factor']:.2f}"
+            f"{rec['realtime_factor']:.2f}, once moving {rec['realtime_factor_moving']:.2f}"
         )
     print("most compiled in the first run (stage | function: compilations):")
     for name, n in list(records[0]["functions"].items())[:12]:

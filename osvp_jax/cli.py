@@ -216,7 +216,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"MDE {m['mde_m'] * 1e3:.1f} mm, MOE {m['moe']:.3f}, coverage {m['coverage']:.3f}, "
         f"Chamfer {m['chamfer_m'] * 1e3:.1f} mm, clearance {m['clearance_m'] * 1e3:.0f} mm, "
         f"max |e_dist| {m['max_abs_e_dist_m'] * 1e3:.0f} mm after 10 cm, {m['n_reconfigurations']} reconfigurations, "
-        f"{m['total_s']:.0f} s, real-time factor {m['realtime_factor']:.2f}"
+        f"{m['total_s']:.0f} s, real-time factor {m['realtime_factor']:.2f} "
+        f"({m['realtime_factor_moving']:.2f} once moving, after {m['startup_s']:.1f} s to start)"
     )
     if outcome.result.execution.stopped:
         print(f"the robot {outcome.result.execution.stopped}")

@@ -234,7 +234,9 @@ def compute_metrics(
     """Section V-A against the ground truth: L, MDE, MOE over all executed poses, PDSA over all frames,
     Chamfer (squared [m^2] as in the paper, and mean distance [m]) of the reconstruction, coverage;
     and, given the robot, its clearance from the object over all executed poses (at most
-    ExecutionConfig.interpolation_step apart in every joint; NaN without the robot); realtime_factor."""
+    ExecutionConfig.interpolation_step apart in every joint; NaN without the robot); realtime_factor
+    over the whole execution, startup_s [s] of it before the robot first moved, and
+    realtime_factor_moving over the rest (the work per chunk against the camera's motion)."""
     d_star = config.pipeline.d_star
     T = result.execution.T_world_cam
     samples, _ = gt.surface_samples(config.n_surface_samples, seed=seed)
@@ -246,6 +248,9 @@ def compute_metrics(
     else:
         chamfer_sq = chamfer_m = math.nan
     path = path_metrics(result.execution.q, T, robot, gt, d_star)
+    speed = config.pipeline.execution.speed
+    execution_s = result.timings.get("execution", math.nan)
+    startup_s = float(result.timings.get("execution_start", math.nan))
     return {
         **{k: path[k] for k in ("path_length_m", "mde_m", "moe")},
         "pdsa_per_m2": metrics.pdsa(sum(camera.object_pixels), gt.area),
@@ -263,9 +268,9 @@ def compute_metrics(
         "joint_limit_violations": path["joint_limit_violations"],
         "stopped_early": 1.0 if result.execution.stopped else 0.0,
         "coverage_estimate": float(result.diagnostics.get("coverage_estimate", math.nan)),
-        "realtime_factor": realtime_factor(
-            path["path_length_m"], config.pipeline.execution.speed, result.timings.get("execution", math.nan)
-        ),
+        "realtime_factor": realtime_factor(path["path_length_m"], speed, execution_s),
+        "startup_s": startup_s,
+        "realtime_factor_moving": realtime_factor(path["path_length_m"], speed, execution_s - startup_s),
     }
 
 

@@ -16,7 +16,7 @@ import pytest
 from osvp_jax import compile_cache
 from tests.conftest import cli_run
 
-TIMES = ("planning_s", "total_s", "realtime_factor", "timings_s")  # the only fields that may differ
+TIMES = ("planning_s", "total_s", "realtime_factor", "startup_s", "realtime_factor_moving", "timings_s")  # may differ
 
 
 def _outputs(out: Path) -> tuple[dict, np.ndarray]:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from osvp_jax import cli, experiment, metrics, world
+from osvp_jax.pipeline import ExecutionConfig
 
 
 @pytest.fixture(scope="module")
@@ -87,6 +88,13 @@ def test_metrics_are_finite_and_in_range(sphere_runs):
     assert m["pdsa_per_m2"] > 0 and m["chamfer_m"] > 0 and m["chamfer_sq_m2"] > 0
     assert m["chamfer_sq_m2"] <= m["chamfer_m"] ** 2 * 10 + 1e-6  # squared distances vs their mean
     assert 0 < m["planning_s"] <= m["total_s"]
+    # the start (the first chunk planned and checked) is part of the execution, which the moving factor leaves out
+    execution_s, speed = m["timings_s"]["execution"], ExecutionConfig().speed
+    assert 0 < m["startup_s"] < execution_s
+    assert m["realtime_factor"] == pytest.approx(m["path_length_m"] / speed / execution_s, rel=1e-9)
+    assert m["realtime_factor_moving"] == pytest.approx(
+        m["path_length_m"] / speed / (execution_s - m["startup_s"]), rel=1e-9
+    )
     assert m["d_star_m"] == 0.25
     # the camera saw most of the sphere, and the reconstruction is within centimetres of it
     assert m["coverage"] > 0.5 and m["chamfer_m"] < 0.05  # the sphere's radius is 0.06 m

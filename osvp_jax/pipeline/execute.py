@@ -297,7 +297,10 @@ def execute_path(
     params = params.with_weights(ten=w.ten * config.smoothness_scale, curv=w.curv * config.smoothness_scale)
     # [s] map_update: the host's part (rays, carving, dispatch); the training runs on the device
     # meanwhile, and whatever waits for the device next (mostly the replanner) waits for it too
-    timings = {"replan": 0.0, "map_update": 0.0, "capture": 0.0}
+    # start: from this call until the robot first moves (the first chunk planned and checked; in a
+    # process that has not compiled the loop's programs yet, their compilation)
+    timings = {"replan": 0.0, "map_update": 0.0, "capture": 0.0, "start": 0.0}
+    t_call = time.perf_counter()
     messages: list[str] = []
     e_dist = np.full(n, np.nan)
     e_orient = np.full(n, np.nan)
@@ -380,6 +383,8 @@ def execute_path(
             e_orient[start:stop] = eo[start:stop]
         else:
             steps, T_steps = _poses_through(robot, q_work, start, stop, config)
+        if k == 0:
+            timings["start"] = time.perf_counter() - t_call
         for j, ((i, q_i), T_i) in enumerate(zip(steps, T_steps)):
             travel = float(np.linalg.norm(T_i[:3, 3] - poses[-1][:3, 3]))
             dt = step_time(q_i - executed[-1], travel, config.speed, v_lim)
@@ -418,6 +423,7 @@ def execute_path(
             progress(stop, n)
     if stopped:
         messages.append(stopped)
+        timings["start"] = timings["start"] or time.perf_counter() - t_call  # it never moved: all of it
     if counts["chunks_rejected"]:
         messages.append(
             f"{counts['chunks_rejected']} chunks failed the check before execution (replanned with the "

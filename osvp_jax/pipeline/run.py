@@ -190,6 +190,7 @@ def run_pipeline(
     )
     messages += list(execution.messages)
     timings["execution"] = time.perf_counter() - t0
+    timings["execution_start"] = execution.timings["start"]  # [s] of it before the robot first moved
     online_estimate = None  # the online rounds' last estimate: that of the final map, observed points and frames
     if config.online_views is not None:
         _progress(progress, "online views")
