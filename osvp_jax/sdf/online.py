@@ -239,7 +239,7 @@ class OnlineMap:
 
     def update(self, frame: Frame) -> UpdateInfo:
         """Learn from one more frame (incremental). Returns UpdateInfo; skips bad frames with a warning."""
-        if not self._submit(frame, stacklevel=3):
+        if not self._submit(frame):
             return UpdateInfo(False, False, 0, float("nan"), float("nan"), self.pending_steps)
         return self._sync()
 
@@ -247,13 +247,13 @@ class OnlineMap:
         """`update` without waiting for it: the update runs in the background (JAX's asynchronous
         dispatch) while the caller goes on, and the map's next use waits for it. Returns whether the
         frame was used (False: skipped with a warning)."""
-        return self._submit(frame, stacklevel=3)
+        return self._submit(frame)
 
-    def _submit(self, frame: Frame, stacklevel: int) -> bool:
+    def _submit(self, frame: Frame) -> bool:
         try:
             _, rays, _ = frame_rays(frame, self.region, self.config, self._rng, closing=False, image=False)
         except BadFrameError as err:
-            warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=stacklevel)
+            warnings.warn(f"OnlineMap.update: skipped a frame: {err}", stacklevel=3)  # the caller of update or submit
             return False
         pending = self._pending if self._info is None else self._info[4].astype(jnp.int32)
         self._replay, self._state, self._info = self._device_update(self._replay, rays.packed, pending, self._schedule)
