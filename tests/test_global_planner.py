@@ -31,7 +31,7 @@ from osvp_jax.planner import (
     sphere_avoiding_distances,
 )
 from osvp_jax.planner.ordering import path_cost
-from osvp_jax.planner.viewspace import SOURCE_SURFACE, look_at_rotation
+from osvp_jax.planner.viewspace import SOURCE_SURFACE, generate_candidates, lifted_normals, look_at_rotation
 
 SMALL = PlannerConfig(
     view_space=ViewSpaceConfig(n_surface_views=24, n_sphere_views=16, n_seeds=6),
@@ -662,3 +662,24 @@ def test_arc_misses_find_the_poses_out_of_reach(robot):
     assert frac.shape == (2,) and frac[0] == 0.0 and frac[1] >= 0.5
     with pytest.raises(ValueError, match="n_samples"):
         arc_misses(robot, T[:1], T[1:], center, q_a[None], n_samples=0)
+
+
+def test_lift_low_turns_a_downward_normal_up_to_the_lowest_camera():
+    """A rim point 4 mm above the table whose normal points 40 degrees below the horizontal: lifted,
+    its candidate camera sits at table + min_camera_height, in the normal's azimuth; without the
+    lift it is dropped. A normal straight down and one that already clears the table are kept as
+    they are."""
+    cfg = ViewSpaceConfig(standoff=0.25, table_height=0.0, min_camera_height=0.05, n_sphere_views=0, lift_low=True)
+    down = np.deg2rad(-40.0)
+    pts = np.array([[0.5, 0.0, 0.004], [0.6, 0.0, 0.004], [0.7, 0.0, 0.004]])
+    nrm = np.array([[0.0, np.cos(down), np.sin(down)], [0.0, 0.0, -1.0], [0.6, 0.0, 0.8]])
+    lifted = lifted_normals(pts, nrm, cfg)
+    np.testing.assert_allclose(np.linalg.norm(lifted, axis=1), 1.0, atol=1e-12)
+    assert pts[0, 2] + cfg.standoff * lifted[0, 2] == pytest.approx(cfg.min_camera_height, abs=1e-6)
+    assert lifted[0, 0] == 0.0 and lifted[0, 1] > 0  # the same azimuth (+y)
+    np.testing.assert_array_equal(lifted[1:], nrm[1:])
+    prior = Prior(pts, nrm, trimesh.creation.box(extents=(0.01, 0.01, 0.01)), pts[0])
+    p_lift, _, _ = generate_candidates(prior, cfg)
+    p_drop, _, _ = generate_candidates(prior, dataclasses.replace(cfg, lift_low=False))
+    assert len(p_lift) == 2 and len(p_drop) == 1  # the straight-down normal's camera is below the table
+    assert p_lift[:, 2].min() == pytest.approx(cfg.min_camera_height, abs=1e-6)

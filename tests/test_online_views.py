@@ -12,7 +12,7 @@ import trimesh
 
 from osvp_jax.frames import Frame, Intrinsics
 from osvp_jax.pipeline import Execution, OnlineViewsConfig, surface_estimate
-from osvp_jax.pipeline.online_views import concatenate, views_reached
+from osvp_jax.pipeline.online_views import concatenate, footprint_rim, not_seen_through, views_reached
 
 R = 0.1  # [m] sphere radius
 
@@ -168,6 +168,16 @@ def test_footprint_of_a_cylinder_on_the_table_is_its_unseen_bottom():
     assert 0 < est.observed[est.on_table].mean() < 1
     base = est.points[est.on_table]
     assert np.linalg.norm(base[:, :2] - [0.5, 0.0], axis=1).max() < a
+    # the rim all round the bottom, next to the wall's lowest points: observed
+    rim = est.points[est.rim]
+    assert len(rim) > 0.8 * 2 * np.pi * a / 0.008 and est.rim_coverage == 1.0  # about one per 8 mm
+    np.testing.assert_allclose(np.linalg.norm(rim[:, :2] - [0.5, 0.0], axis=1), a, atol=0.008)
+    # the wall seen down to 12 mm only: the rim is not, and its points are the targets
+    high = pts[:, 2] > 0.012
+    est = surface_estimate(
+        (pts[high], nrm[high]), (np.zeros((0, 3)), np.zeros((0, 3))), None, [], OnlineViewsConfig(), table_height=0.0
+    )
+    assert est.rim.any() and est.rim_coverage == 0.0 and (est.targets == est.rim).all()
 
 
 def test_prior_points_inside_the_map_are_not_surface(sphere):
@@ -203,3 +213,50 @@ def test_no_footprint_where_a_frame_saw_the_table():
         table_height=0.0,
     )
     assert not est.on_table.any() and est.coverage == pytest.approx(1.0)
+
+
+def test_the_rim_is_observed_only_by_what_was_seen_of_it():
+    """A prior point 4 mm above the table (the rim, under an object's side) with an observed point
+    7 mm above it stays a target: what a camera saw above the rim does not show the rim. The same pair
+    3 cm higher counts as observed (within observed_radius). On the rim, the fused cloud decides,
+    within rim_radius: a cloud point 4 mm beside it observes it, 8 mm does not."""
+    cfg = OnlineViewsConfig()
+    nrm = np.array([[0.0, -1.0, 0.0]])
+    rim, high = np.array([[0.5, 0.0, 0.004]]), np.array([[0.5, 0.0, 0.034]])
+    up, side = np.array([0.0, 0.0, 0.007]), np.array([0.001, 0.0, 0.0])
+    cases = ((rim, rim + up, None, True), (high, high + up, None, False))
+    cases += ((rim, rim + 8 * side, rim + 4 * side, False), (rim, rim + 4 * side, rim + 8 * side, True))
+    for prior_p, obs_p, cloud, target in cases:
+        est = surface_estimate((obs_p, nrm), (prior_p, nrm), None, [], cfg, table_height=0.0, cloud=cloud)
+        assert est.targets.any() == target
+
+
+def test_footprint_rim_is_the_grid_edge_with_outward_normals():
+    """A 5 x 5 footprint grid: its 16 border points are the rim, each normal pointing away from the
+    centre (axis-aligned at the sides' middles, diagonal at the corners); one point alone has none."""
+    s = 0.008
+    g = np.stack(np.meshgrid(np.arange(5), np.arange(5), indexing="ij"), -1).reshape(-1, 2) * s
+    base = np.concatenate([g, np.zeros((25, 1))], axis=1)
+    rim, nrm = footprint_rim(base, s)
+    assert len(rim) == 16 and not np.isin(rim[:, :2], [s, 2 * s, 3 * s]).all(axis=1).any()
+    np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0)
+    assert (np.einsum("ij,ij->i", nrm, rim - base.mean(axis=0)) > 0).all() and (nrm[:, 2] == 0).all()
+    by_point = {tuple(np.round(p[:2] / s).astype(int)): n[:2] for p, n in zip(rim, nrm)}
+    np.testing.assert_allclose(by_point[(0, 2)], [-1.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(by_point[(2, 4)], [0.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(by_point[(4, 4)], [np.sqrt(0.5), np.sqrt(0.5)], atol=1e-12)
+    assert len(footprint_rim(base[:1], s)[0]) == 0
+
+
+def test_the_online_occluder_leaves_out_the_faces_frames_saw_through():
+    """A frame from below measured 2 m in every pixel: a box 0.5 m in front of it lies in seen free
+    space and is left out of the occluder; a box about 2 m away, where the rays ended, stays."""
+    K = Intrinsics(width=64, height=48, fx=20.0, fy=20.0, cx=31.5, cy=23.5)
+    T = np.eye(4)  # camera +z along world +z: it looks up
+    T[2, 3] = -0.5
+    frame = Frame(depth=np.full((48, 64), 2.0, np.float32), intrinsics=K, T_world_cam=T)
+    near, far = (trimesh.creation.box(extents=(0.05, 0.05, 0.05)).apply_translation([0, 0, z]) for z in (0.0, 1.52))
+    occluder = not_seen_through(trimesh.util.concatenate([near, far]), [frame], 0.015, table_height=-1.0)
+    assert len(occluder.faces) == len(far.faces)
+    np.testing.assert_allclose(occluder.bounds, far.bounds)
+    assert not_seen_through(near, [frame], 0.015, table_height=-1.0) is near  # nothing left: the mesh as it was

@@ -91,6 +91,8 @@ class OnlineViewsConfig:
     max_views: int = 8  # views added in all rounds together
     max_extra_path: float = 0.3  # camera path the added views may take, as a share of the planned path's length
     observed_radius: float = 0.01  # [m] a point of S this close to an observed point is observed
+    rim_height: float = 0.01  # [m] a point of S this close above the table (the rim, under the object's side) ...
+    rim_radius: float = 0.005  # [m] ... is observed only this close to a point of the fused cloud as low
     frontier_reach: float = 0.04  # [m] M_c's surface this close to an observed point is frontier
     base_height: float = 0.015  # [m] surface points this close above the table outline the object's footprint
     voxel: float = 0.008  # [m] voxels in which coverage is counted
@@ -103,7 +105,15 @@ class OnlineViewsConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"OnlineViewsConfig.{name} must be an int >= 0, got {v!r}")
-        for name in ("max_extra_path", "observed_radius", "frontier_reach", "base_height", "voxel"):
+        for name in (
+            "max_extra_path",
+            "observed_radius",
+            "rim_height",
+            "rim_radius",
+            "frontier_reach",
+            "base_height",
+            "voxel",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"OnlineViewsConfig.{name} must be > 0, got {getattr(self, name)!r}")
 

@@ -3,25 +3,33 @@ planner run again on what the camera has learnt), and the planner's own coverage
 
 The current surface estimate S, without ground truth:
 
-    S = observed points  U  prior points that no frame carved and no observed point replaced
-        U  frontier: M_c's surface within `frontier_reach` of an observed point, farther than
-           `observed_radius` from all of them, and not carved by any frame
-
+    S = observed points  U  prior points above the table that no frame carved and no observed point
+        replaced
+        U  frontier: M_c's surface within `frontier_reach` of an observed point, not observed, and
+           not carved by any frame
+        U  rim: where the object meets the table, the edge of the footprint below (half a voxel out
+           and up from its outer cells), its normals outward and horizontal
         U  footprint: the table under the object (the convex hull, in x-y, of S's points less than
            `base_height` above the table, where no frame saw the table), which no camera can see;
            observed where within `observed_radius` of an observed point (a thin part's underside)
 
 (the frontier is the map's continuation of the observed surface into space no ray has reached:
 where a leaf or an edge goes on past what the camera saw). A point of S is observed when an observed
-point lies within `observed_radius`; the estimated coverage is the share of S's voxels (`voxel`)
-that hold an observed point, each voxel weighted by the area it holds (an estimate of the true
-coverage, whose surface samples include the object's underside); the observable coverage leaves the
-footprint out and decides when to stop.
+point lies within `observed_radius`; less than `rim_height` above the table, only when a point of
+the fused cloud as low lies within `rim_radius`: the points seen on an object's side lie within
+observed_radius of the rim beneath it, which a camera above the rim does not see. The estimated
+coverage is the share of S's voxels (`voxel`) that hold an observed point, each voxel weighted by the
+area it holds (an estimate of the true coverage, whose surface samples include the object's
+underside); the observable coverage leaves the footprint out, the rim's coverage is the observed
+share of its points (a band too narrow for the voxels), and the two decide when to stop.
 
-After the planned path, while the estimate is below `target_coverage` and the view and path budgets
-last, the global planner (view space, visibility, set cover, order) is run on S with the unobserved
-points as the only ones to cover, starting at the current view; the new views are joined by the
-same path and IK and executed with the same replanning, so M_c and the observed points keep growing.
+After the planned path, while either is below `target_coverage` and the view and path budgets last,
+the global planner (view space, visibility, set cover, order) is run on S with the unobserved points
+as the only ones to cover, starting at the current view. Its candidates too low for the camera are
+lifted to the lowest camera height (the rim's views look along the table), and its occluder is M_c's
+surface less what frames saw through (a map fatter than the object at its rim would hide the rim).
+The new views are joined by the same path and IK and executed with the same replanning, so M_c and
+the observed points keep growing.
 """
 
 from __future__ import annotations
@@ -49,18 +57,25 @@ from osvp_jax.sdf import OnlineMap, phi_at
 @dataclasses.dataclass(frozen=True, eq=False)
 class SurfaceEstimate:
     """S of the module docstring: points (N, 3) [m], outward normals (N, 3), observed (N,) bool,
-    on_table (N,) bool (the footprint); coverage (the observed share of S's area, counted in voxels
-    of `voxel` [m], see `_area_shares`) and observable_coverage (the same without the footprint);
-    n_frontier (points of S from M_c's frontier)."""
+    on_table (N,) bool (the footprint), rim (N,) bool (the footprint's rim); coverage (the observed
+    share of S's area, counted in voxels of `voxel` [m], see `_area_shares`) and observable_coverage
+    (the same without the footprint); n_frontier (points of S from M_c's frontier)."""
 
     points: np.ndarray
     normals: np.ndarray
     observed: np.ndarray
     on_table: np.ndarray
+    rim: np.ndarray
     coverage: float
     observable_coverage: float
     n_frontier: int
     voxel: float
+
+    @property
+    def rim_coverage(self) -> float:
+        """The observed share of the rim's points (1 without a rim): a band too narrow for the voxel
+        count, which the lowest views must see."""
+        return float(self.observed[self.rim].mean()) if self.rim.any() else 1.0
 
     @property
     def targets(self) -> np.ndarray:
@@ -69,11 +84,14 @@ class SurfaceEstimate:
 
     @property
     def n_unobserved_voxels(self) -> int:
-        """Voxels of the targets that hold no observed point."""
+        """Voxels of the targets that hold no observed point (of the rim's targets: all of them,
+        since the observed points beside the rim are not the rim)."""
         if not len(self.points):
             return 0
-        seen = {tuple(k) for k in _voxels(self.points[self.observed], self.voxel)}
-        return sum(tuple(k) not in seen for k in _voxels(self.points[self.targets], self.voxel))
+        seen = {tuple(k) for k in _voxels(self.points[self.observed & ~self.rim], self.voxel)}
+        rim = {tuple(k) for k in _voxels(self.points[self.targets & self.rim], self.voxel)}
+        others = _voxels(self.points[self.targets & ~self.rim], self.voxel)
+        return len(rim) + sum(tuple(k) not in seen and tuple(k) not in rim for k in others)
 
 
 def _voxels(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -99,6 +117,28 @@ def footprint(points: np.ndarray, table_height: float, base_height: float, spaci
     return np.concatenate([inside, np.full((len(inside), 1), table_height)], axis=1)
 
 
+def footprint_rim(base: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """The edge of a footprint (points (K, 3) on a grid `spacing` apart, as `footprint` gives them):
+    its points with fewer than 4 grid neighbours, and their outward horizontal normals (away from the
+    mean of the footprint points within 2 spacings; away from the footprint's centre for a point
+    alone). (E, 3) [m] and (E, 3)."""
+    base = np.asarray(base, np.float64).reshape(-1, 3)
+    if not len(base):
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    tree = cKDTree(base[:, :2])
+    n_near = np.array([len(i) for i in tree.query_ball_point(base[:, :2], 1.01 * spacing)]) - 1
+    edge = base[n_near < 4]
+    local = np.array([base[i, :2].mean(axis=0) for i in tree.query_ball_point(edge[:, :2], 2.01 * spacing)])
+    out = edge[:, :2] - local
+    alone = np.linalg.norm(out, axis=1) < 1e-3 * spacing
+    out[alone] = edge[alone, :2] - base[:, :2].mean(axis=0)
+    length = np.linalg.norm(out, axis=1)
+    ok = length > 1e-3 * spacing  # a footprint of one point has no outward direction
+    normals = np.zeros((int(ok.sum()), 3))
+    normals[:, :2] = out[ok] / length[ok, None]
+    return edge[ok], normals
+
+
 def _carved(points: np.ndarray, frames: list[Frame], margin: float, table_height: float | None = None) -> np.ndarray:
     carving = FreeSpaceCarving(points, margin, table_height)
     for frame in frames:
@@ -115,21 +155,34 @@ def surface_estimate(
     carve_margin: float = 0.015,
     table_height: float = TABLE_HEIGHT,
     map_phi: Callable[[np.ndarray], np.ndarray] | None = None,
+    cloud: np.ndarray | None = None,
 ) -> SurfaceEstimate:
     """S and its estimated coverage (module docstring) from the observed points and their normals,
     M_p's surface points and normals ((P, 3) [m] each), M_c's marching-cubes mesh (None: no
     frontier), the frames taken so far (free-space carving) and M_c's phi (points (P, 3) -> (P,)
-    [m]; prior points where it is below -observed_radius lie inside the object; None: not used)."""
+    [m]; prior points where it is below -observed_radius lie inside the object; None: not used) and
+    the fused cloud (C, 3) [m] that decides the rim (None: the observed points)."""
     obs_p, obs_n = (np.asarray(a, np.float64).reshape(-1, 3) for a in observed)
     tree = cKDTree(obs_p) if len(obs_p) else None
+    low = obs_p if cloud is None else np.asarray(cloud, np.float64).reshape(-1, 3)
+    low = low[low[:, 2] < table_height + config.rim_height]
+    tree_low = cKDTree(low) if len(low) else None
 
-    def near_observed(points, radius):
-        if tree is None or len(points) == 0:
+    def near_observed(points, radius, rim=False):
+        t = tree_low if rim else tree
+        if t is None or len(points) == 0:
             return np.zeros(len(points), bool)
-        return np.isfinite(tree.query(points, distance_upper_bound=radius)[0])
+        return np.isfinite(t.query(points, distance_upper_bound=radius)[0])
+
+    def observed_at(points):  # on the rim, only what was seen of the rim counts
+        rim = points[:, 2] < table_height + config.rim_height
+        seen = near_observed(points, config.observed_radius)
+        seen[rim] = near_observed(points[rim], config.rim_radius, rim=True)
+        return seen
 
     prior_p, prior_n = (np.asarray(a, np.float64).reshape(-1, 3) for a in prior_surface)
-    keep = ~_carved(prior_p, frames, carve_margin, table_height) & ~near_observed(prior_p, config.observed_radius)
+    keep = ~_carved(prior_p, frames, carve_margin, table_height) & ~observed_at(prior_p)
+    keep &= prior_p[:, 2] > table_height  # not the prior's guess into the table
     if map_phi is not None and keep.any():
         keep[keep] &= np.asarray(map_phi(prior_p[keep])) >= -config.observed_radius
     front_p = front_n = np.zeros((0, 3))
@@ -137,7 +190,7 @@ def surface_estimate(
         c, n = np.asarray(map_mesh.triangles_center), np.asarray(map_mesh.face_normals)
         _, first = np.unique(np.floor(c / config.voxel).astype(np.int64), axis=0, return_index=True)
         c, n = c[first], n[first]
-        band = near_observed(c, config.frontier_reach) & ~near_observed(c, config.observed_radius)
+        band = near_observed(c, config.frontier_reach) & ~observed_at(c)
         band &= c[:, 2] > table_height + config.voxel  # not the map's guess into the table
         band[band] &= ~_carved(c[band], frames, carve_margin, table_height)
         front_p, front_n = c[band], n[band]
@@ -145,17 +198,24 @@ def surface_estimate(
     base_p = footprint(surface, table_height, config.base_height, config.voxel)
     # the table seen there (a frame measured it, or beyond): not under the object
     base_p = base_p[~_carved(base_p, frames, -0.003)]
+    rim_p, rim_n = footprint_rim(base_p, config.voxel)
+    rim_p += config.voxel / 2 * (rim_n + [0.0, 0.0, 1.0])  # the cell's outer edge, in the voxels above the table
+    n_before_rim = len(surface)
+    surface = np.concatenate([surface, rim_p])
     base_seen = near_observed(base_p, config.observed_radius)  # the underside of a thin part seen from above
     base_p[:, 2] -= config.voxel / 2  # below the table plane: voxels of their own
     points = np.concatenate([surface, base_p])
-    normals = np.concatenate([obs_n, prior_n[keep], front_n, np.tile([0.0, 0.0, -1.0], (len(base_p), 1))])
+    normals = np.concatenate([obs_n, prior_n[keep], front_n, rim_n, np.tile([0.0, 0.0, -1.0], (len(base_p), 1))])
     seen = np.zeros(len(points), bool)
     seen[: len(obs_p)] = True
+    seen[n_before_rim : len(surface)] = observed_at(rim_p)
     seen[len(surface) :] = base_seen
+    rim = np.zeros(len(points), bool)
+    rim[n_before_rim : len(surface)] = True
     on_table = np.zeros(len(points), bool)
     on_table[len(surface) :] = True
     coverage, observable = _area_shares(points, normals, seen, on_table, config.voxel)
-    return SurfaceEstimate(points, normals, seen, on_table, coverage, observable, len(front_p), config.voxel)
+    return SurfaceEstimate(points, normals, seen, on_table, rim, coverage, observable, len(front_p), config.voxel)
 
 
 def _area_shares(points, normals, seen, on_table, voxel: float) -> tuple[float, float]:
@@ -261,16 +321,21 @@ def add_views(
             ex.carve_margin,
             pc.table_height,
             lambda p: phi_at(online.map, p),
+            observed.cloud(),
         )
         return est, mesh
 
     est, mesh = estimate()
     stop = ""
+    tried = np.zeros((0, 3))  # [m] targets of earlier rounds: their views were planned, and had their chance
     for round_i in range(online_config.max_rounds + 1):
-        if est.observable_coverage >= online_config.target_coverage:
+        fresh = est.targets.copy()
+        if len(tried) and fresh.any():
+            fresh[fresh] = ~np.isfinite(cKDTree(tried).query(est.points[fresh], distance_upper_bound=est.voxel)[0])
+        if min(est.observable_coverage, est.rim_coverage) >= online_config.target_coverage:
             stop = (
-                f"estimated coverage {est.observable_coverage:.3f} of the surface above the table reached the "
-                f"target {online_config.target_coverage}"
+                f"estimated coverage {est.observable_coverage:.3f} of the surface above the table and "
+                f"{est.rim_coverage:.3f} of its rim reached the target {online_config.target_coverage}"
             )
         elif est.n_unobserved_voxels < online_config.min_unobserved:
             stop = f"{est.n_unobserved_voxels} unobserved voxels left (< {online_config.min_unobserved})"
@@ -279,14 +344,17 @@ def add_views(
             stop = "the round is spent" if n == 1 else f"the {n} rounds are spent"
         elif n_added >= online_config.max_views:
             stop = f"the view budget ({online_config.max_views}) is spent"
+        elif not fresh.any():
+            stop = f"the views planned for the {int(est.targets.sum())} unobserved points left them unobserved"
         if stop:
             break
         q_now = execution.q[-1]
-        occluder = mesh if mesh is not None else prior.mesh
+        occluder = prior.mesh if mesh is None else not_seen_through(mesh, frames, ex.carve_margin, pc.table_height)
         surface = Prior(est.points, est.normals, occluder, prior.center)
-        plan = plan_views(
-            surface, robot, q_now, config.planner_config(), targets=est.targets, arc_misses=reach_check(robot, config)
-        )
+        pcfg = config.planner_config()
+        pcfg = dataclasses.replace(pcfg, view_space=dataclasses.replace(pcfg.view_space, lift_low=True))
+        plan = plan_views(surface, robot, q_now, pcfg, targets=fresh, arc_misses=reach_check(robot, config))
+        tried = np.concatenate([tried, est.points[fresh]])
         keep = min(plan.n_views, 1 + online_config.max_views - n_added)
         path, length, stop = None, 0.0, ""
         while keep >= 2:  # the fewest views dropped from the end that fit the remaining path budget
@@ -334,13 +402,22 @@ def add_views(
         n_added += reached
         messages.append(
             f"online views, round {round_i + 1}: estimated coverage {est.coverage:.3f}, "
-            f"{reached} view{'s' if reached != 1 else ''} added for {int(est.targets.sum())} unobserved points "
+            f"{reached} view{'s' if reached != 1 else ''} added for {int(fresh.sum())} unobserved points "
             f"({est.n_frontier} on M_c's frontier), {length:.2f} m"
             + (f" (the robot stopped after {reached} of {keep - 1}: {more.stopped})" if more.stopped else "")
         )
         est, mesh = estimate()
     messages.append(f"online views: {n_added} added, {used_m:.2f} m; {stop}")
     return OnlineViews(execution, n_added, used_m, est, tuple(messages), execute_s)
+
+
+def not_seen_through(mesh: trimesh.Trimesh, frames: list[Frame], margin: float, table_height: float) -> trimesh.Trimesh:
+    """The faces of M_c's mesh whose centres no frame has carved (free-space carving with `margin`
+    [m] and the table rule): the occluder of the online rounds, without the map's guesses in space
+    that rays crossed, such as a rim fatter than the object, which would hide the rim from the views
+    planned for it; the mesh itself where no face would be left."""
+    faces = np.flatnonzero(~_carved(np.asarray(mesh.triangles_center), frames, margin, table_height))
+    return mesh.submesh([faces], append=True) if len(faces) else mesh
 
 
 def _first_views(plan, k: int):

@@ -226,6 +226,7 @@ def run_pipeline(
             config.execution.carve_margin,
             pc.table_height,
             lambda p: phi_at(final_map, p),
+            cloud,
         )
     )
     diagnostics["coverage_estimate"] = estimate.coverage

@@ -35,6 +35,7 @@ class ViewSpaceConfig:
     sphere_radius: float | None = None  # [m]; None: standoff + the prior's radius
     table_height: float = TABLE_HEIGHT  # [m] z of the table top
     min_camera_height: float = 0.05  # camera at least this far above the table [m]
+    lift_low: bool = False  # normal-offset candidates below min_camera_height are turned up to it, not dropped
     collision_margin: float = 0.01  # clearance of every robot sphere [m]
     n_seeds: int = 8  # IK seeds per candidate (home + random)
     n_solutions: int = 4  # distinct IK solutions kept per candidate (the first: nearest to home)
@@ -122,12 +123,16 @@ def generate_candidates(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unfiltered candidates: positions p_world (M, 3), rotations R_world_cam (M, 3, 3), source (M,).
     The normal-offset ones come from the surface points `targets` (bool (N,); None: all). Candidates
-    whose camera would be below table_height + min_camera_height are dropped."""
+    whose camera would be below table_height + min_camera_height are dropped, or with lift_low, the
+    normal-offset ones turned up about the horizontal until the camera is at that height (the lowest
+    view of a rim that faces down; dropped where that needs more than 90 degrees)."""
     ps, zs, src = [], [], []
     pool = np.arange(prior.n_points) if targets is None else np.flatnonzero(targets)
     if len(pool) and config.n_surface_views:
         idx = pool[farthest_point_indices(prior.surface_points[pool], config.n_surface_views)]
         n = prior.surface_normals[idx]
+        if config.lift_low:
+            n = lifted_normals(prior.surface_points[idx], n, config)
         ps.append(prior.surface_points[idx] + config.standoff * n)
         zs.append(-n)
         src.append(np.full(len(idx), SOURCE_SURFACE))
@@ -143,6 +148,20 @@ def generate_candidates(
     keep = p[:, 2] >= config.table_height + config.min_camera_height
     p, z, s = p[keep], z[keep], s[keep]
     return p, look_at_rotation(p, p + z), s
+
+
+def lifted_normals(points: np.ndarray, normals: np.ndarray, config: ViewSpaceConfig) -> np.ndarray:
+    """The normals (N, 3) turned up in their vertical plane where points + standoff * normal would be
+    below table_height + min_camera_height, to the elevation that puts it at that height; a normal
+    with no horizontal part, or a point too low for any elevation, is left as it is (and dropped)."""
+    n = np.asarray(normals, np.float64).copy()
+    sin_min = (config.table_height + config.min_camera_height - points[:, 2]) / config.standoff + 1e-6
+    horiz = np.linalg.norm(n[:, :2], axis=1)
+    lift = (n[:, 2] < sin_min) & (horiz > 1e-6) & (sin_min <= 1.0)
+    s = np.clip(sin_min[lift], -1.0, 1.0)
+    n[lift, :2] = n[lift, :2] / horiz[lift, None] * np.sqrt(1.0 - s**2)[:, None]
+    n[lift, 2] = s
+    return n
 
 
 def robot_collision_free(
@@ -243,6 +262,7 @@ __all__ = [
     "farthest_point_indices",
     "fibonacci_directions",
     "generate_candidates",
+    "lifted_normals",
     "look_at_rotation",
     "reachable_candidates",
     "robot_collision_free",
