@@ -45,7 +45,8 @@ class RunFolder:
 
     def pose_times(self) -> np.ndarray:
         """(P,) time of each executed pose [s], from the frames' time stamps: interpolated between
-        frames along the camera's arc length and extended beyond them at the frames' mean speed."""
+        frames along the camera's arc length and extended beyond them at the frames' mean speed (at a
+        pose where several frames were taken, the last one's stamp)."""
         s = self.arc_length()
         fi, ft = self.frame_index, self.frame_time
         if len(fi) >= 2 and ft[-1] > ft[0] and s[fi[-1]] > s[fi[0]]:

@@ -44,7 +44,11 @@ def test_read_run_gives_the_trajectory_and_clear_errors(sphere_run, tmp_path):
     assert run.q.shape == (len(run.T_world_cam), 7) and run.object_mesh is not None and run.reconstruction is not None
     t = run.pose_times()
     assert np.all(np.diff(t) >= 0) and t[0] >= 0
-    np.testing.assert_allclose(t[run.frame_index], run.frame_time, rtol=0, atol=1e-9)  # the frames' own stamps
+    # at each frame's pose, the frame's own stamp (the last frame's where several were taken at one pose)
+    fi = run.frame_index
+    last = np.r_[fi[1:] != fi[:-1], True]
+    np.testing.assert_allclose(t[fi[last]], run.frame_time[last], rtol=0, atol=1e-9)
+    assert np.all(t[fi] >= run.frame_time - 1e-9)
     with pytest.raises(ValueError, match="no such folder"):
         read_run(tmp_path / "nothing")
     (tmp_path / "failed").mkdir()

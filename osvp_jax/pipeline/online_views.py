@@ -29,7 +29,8 @@ as the only ones to cover, starting at the current view. Its candidates too low 
 lifted to the lowest camera height (the rim's views look along the table), and its occluder is M_c's
 surface less what frames saw through (a map fatter than the object at its rim would hide the rim).
 The new views are joined by the same path and IK and executed with the same replanning, so M_c and
-the observed points keep growing.
+the observed points keep growing. Points that a round planned for are not planned for again (on a
+development trial, drill s0, three rounds planned views for the same 15 points and observed none).
 """
 
 from __future__ import annotations
@@ -345,7 +346,7 @@ def add_views(
         elif n_added >= online_config.max_views:
             stop = f"the view budget ({online_config.max_views}) is spent"
         elif not fresh.any():
-            stop = f"the views planned for the {int(est.targets.sum())} unobserved points left them unobserved"
+            stop = f"every one of the {int(est.targets.sum())} unobserved points was planned for in an earlier round"
         if stop:
             break
         q_now = execution.q[-1]
