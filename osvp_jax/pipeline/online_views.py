@@ -177,7 +177,8 @@ def surface_estimate(
 
     def observed_at(points):  # on the rim, only what was seen of the rim counts
         rim = points[:, 2] < table_height + config.rim_height
-        seen = near_observed(points, config.observed_radius)
+        seen = np.zeros(len(points), bool)
+        seen[~rim] = near_observed(points[~rim], config.observed_radius)
         seen[rim] = near_observed(points[rim], config.rim_radius, rim=True)
         return seen
 
@@ -326,6 +327,9 @@ def add_views(
         )
         return est, mesh
 
+    planner = config.planner_config()  # the rim's views lifted to the lowest camera height
+    planner = dataclasses.replace(planner, view_space=dataclasses.replace(planner.view_space, lift_low=True))
+    arc_misses = reach_check(robot, config)
     est, mesh = estimate()
     stop = ""
     tried = np.zeros((0, 3))  # [m] targets of earlier rounds: their views were planned, and had their chance
@@ -352,9 +356,7 @@ def add_views(
         q_now = execution.q[-1]
         occluder = prior.mesh if mesh is None else not_seen_through(mesh, frames, ex.carve_margin, pc.table_height)
         surface = Prior(est.points, est.normals, occluder, prior.center)
-        pcfg = config.planner_config()
-        pcfg = dataclasses.replace(pcfg, view_space=dataclasses.replace(pcfg.view_space, lift_low=True))
-        plan = plan_views(surface, robot, q_now, pcfg, targets=fresh, arc_misses=reach_check(robot, config))
+        plan = plan_views(surface, robot, q_now, planner, targets=fresh, arc_misses=arc_misses)
         tried = np.concatenate([tried, est.points[fresh]])
         keep = min(plan.n_views, 1 + online_config.max_views - n_added)
         path, length, stop = None, 0.0, ""

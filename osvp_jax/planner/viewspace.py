@@ -158,7 +158,7 @@ def lifted_normals(points: np.ndarray, normals: np.ndarray, config: ViewSpaceCon
     sin_min = (config.table_height + config.min_camera_height - points[:, 2]) / config.standoff + 1e-6
     horiz = np.linalg.norm(n[:, :2], axis=1)
     lift = (n[:, 2] < sin_min) & (horiz > 1e-6) & (sin_min <= 1.0)
-    s = np.clip(sin_min[lift], -1.0, 1.0)
+    s = sin_min[lift]  # in (-1, 1]: above n_z >= -1, at most 1 by the mask
     n[lift, :2] = n[lift, :2] / horiz[lift, None] * np.sqrt(1.0 - s**2)[:, None]
     n[lift, 2] = s
     return n
